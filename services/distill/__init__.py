@@ -1,0 +1,1 @@
+"""LensDFF distill service."""

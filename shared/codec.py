@@ -1,0 +1,244 @@
+"""The wire codec: the only place messages become bytes and bytes become messages.
+
+Two payload forms (docs/wire-format.md is the normative description):
+
+* **Frame** (any message; the only form that can carry arrays)::
+
+      0   4 bytes  magic b"LDFF"
+      4   uint16   frame format version (little-endian), currently 1
+      6   uint16   flags, 0
+      8   uint32   header length H in bytes
+      12  H bytes  header, UTF-8 JSON: {"type", "body", "arrays"}
+      ..  zero padding up to the next multiple of 8: the data section starts here
+      ..  array bytes; each array at its own `offset` into the data section
+
+  In `body` each array is replaced by `{"$array": i}`, an index into `arrays`, whose
+  entries are `{"dtype": "<f4", "shape": [480, 640], "offset": 0, "nbytes": 1228800}`.
+* **Plain JSON** (messages without arrays, so `curl` through the REST plugin works): the
+  message's fields as one UTF-8 JSON object. An empty payload means `{}`.
+
+Decoding never unpickles or evaluates anything; every length is checked against the
+payload before it is used.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from typing import Any, TypeVar
+
+import numpy as np
+from pydantic import ValidationError
+
+from lensdff.shared.arrays import MAX_NDIM, WIRE_DTYPES
+from lensdff.shared.errors import BadRequestError
+from lensdff.shared.messages import Message
+
+MAGIC = b"LDFF"
+FRAME_VERSION = 1
+_PREFIX = struct.Struct("<4sHHI")  # magic, version, flags, header length
+ALIGNMENT = 8
+MAX_HEADER_BYTES = 16 * 1024 * 1024
+MAX_ARRAYS = 4096
+ENCODING_FRAME = "application/octet-stream;lensdff-frame-v1"
+ENCODING_JSON = "application/json"
+
+_NUMPY_BY_WIRE = {wire: np.dtype(wire) for wire in WIRE_DTYPES.values()}
+
+M = TypeVar("M", bound=Message)
+
+
+class WireFormatError(BadRequestError):
+    """The payload is not a well-formed frame or JSON message."""
+
+
+def _pad(n: int) -> int:
+    return (-n) % ALIGNMENT
+
+
+def _lift_arrays(value: Any, arrays: list[np.ndarray]) -> Any:
+    """Replace every ndarray in a dumped message by {"$array": i}, collecting them."""
+    if isinstance(value, np.ndarray):
+        arrays.append(value)
+        return {"$array": len(arrays) - 1}
+    if isinstance(value, dict):
+        return {key: _lift_arrays(item, arrays) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_lift_arrays(item, arrays) for item in value]
+    return value
+
+
+def has_arrays(message: Message) -> bool:
+    arrays: list[np.ndarray] = []
+    _lift_arrays(message.model_dump(mode="python"), arrays)
+    return bool(arrays)
+
+
+def encode_frame(message: Message) -> bytes:
+    arrays: list[np.ndarray] = []
+    body = _lift_arrays(message.model_dump(mode="python"), arrays)
+    table = []
+    chunks: list[bytes | memoryview] = []
+    offset = 0
+    for array in arrays:
+        wire = WIRE_DTYPES.get(array.dtype.name)
+        if wire is None:
+            raise TypeError(f"dtype {array.dtype} cannot travel on the wire")
+        little = np.ascontiguousarray(array, dtype=np.dtype(wire))
+        data = memoryview(little).cast("B") if little.nbytes else b""
+        table.append(
+            {"dtype": wire, "shape": list(little.shape), "offset": offset, "nbytes": little.nbytes}
+        )
+        chunks.append(data)
+        pad = _pad(little.nbytes)
+        if pad:
+            chunks.append(bytes(pad))
+        offset += little.nbytes + pad
+    header = json.dumps(
+        {"type": type(message).__name__, "body": body, "arrays": table},
+        separators=(",", ":"),
+        allow_nan=False,
+    ).encode()
+    prefix = _PREFIX.pack(MAGIC, FRAME_VERSION, 0, len(header))
+    head_pad = bytes(_pad(len(prefix) + len(header)))
+    return b"".join([prefix, header, head_pad, *chunks])
+
+
+def encode_json(message: Message) -> bytes:
+    return message.model_dump_json().encode()
+
+
+def encode(message: Message) -> tuple[bytes, str]:
+    """The payload and its Zenoh encoding: plain JSON when the message has no arrays."""
+    if has_arrays(message):
+        return encode_frame(message), ENCODING_FRAME
+    return encode_json(message), ENCODING_JSON
+
+
+def decode(payload: bytes, expected: type[M]) -> M:
+    """Parse a frame or plain JSON payload into `expected`, or raise a typed BadRequest."""
+    if payload[:4] == MAGIC:
+        body = _decode_frame_body(payload, expected)
+    else:
+        body = _decode_json_body(payload)
+    try:
+        return expected.model_validate(body)
+    except ValidationError as error:
+        raise BadRequestError(
+            f"invalid {expected.__name__}: {describe_validation_error(error)}",
+            details={"errors": _error_list(error)},
+        ) from None
+
+
+def _decode_json_body(payload: bytes) -> Any:
+    if not payload.strip():
+        return {}
+    try:
+        body = json.loads(payload.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise WireFormatError(
+            f"payload is neither a LensDFF frame (magic {MAGIC!r}) nor valid UTF-8 JSON: "
+            f"{error}"
+        ) from None
+    if not isinstance(body, dict):
+        raise WireFormatError(f"a JSON message must be an object, got {type(body).__name__}")
+    return body
+
+
+def _decode_frame_body(payload: bytes, expected: type[Message]) -> Any:
+    if len(payload) < _PREFIX.size:
+        raise WireFormatError(f"frame truncated: {len(payload)} bytes, the prefix alone is 12")
+    _, version, _flags, header_len = _PREFIX.unpack_from(payload)
+    if version != FRAME_VERSION:
+        raise WireFormatError(
+            f"frame format version {version} is not supported (this build reads {FRAME_VERSION})"
+        )
+    if header_len > MAX_HEADER_BYTES or _PREFIX.size + header_len > len(payload):
+        raise WireFormatError(
+            f"frame header length {header_len} runs past the payload of {len(payload)} bytes"
+        )
+    try:
+        header = json.loads(payload[_PREFIX.size : _PREFIX.size + header_len].decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise WireFormatError(f"frame header is not valid UTF-8 JSON: {error}") from None
+    if not isinstance(header, dict) or set(header) != {"type", "body", "arrays"}:
+        raise WireFormatError('frame header must be an object with "type", "body", "arrays"')
+    if header["type"] != expected.__name__:
+        raise WireFormatError(
+            f"this verb takes a {expected.__name__}, the frame holds a {header['type']!r}"
+        )
+    data_start = _PREFIX.size + header_len + _pad(_PREFIX.size + header_len)
+    data = memoryview(payload)[data_start:]
+    arrays = _read_array_table(header["arrays"], data)
+    return _place_arrays(header["body"], arrays)
+
+
+def _read_array_table(table: Any, data: memoryview) -> list[np.ndarray]:
+    if not isinstance(table, list) or len(table) > MAX_ARRAYS:
+        raise WireFormatError(f'"arrays" must be a list of at most {MAX_ARRAYS} entries')
+    arrays = []
+    for index, entry in enumerate(table):
+        where = f"array {index}"
+        if not isinstance(entry, dict) or set(entry) != {"dtype", "shape", "offset", "nbytes"}:
+            raise WireFormatError(f'{where}: needs exactly "dtype", "shape", "offset", "nbytes"')
+        dtype = _NUMPY_BY_WIRE.get(entry["dtype"]) if isinstance(entry["dtype"], str) else None
+        if dtype is None:
+            raise WireFormatError(
+                f"{where}: dtype {entry['dtype']!r} is not one of {sorted(_NUMPY_BY_WIRE)} "
+                "(arrays are little-endian)"
+            )
+        shape, offset, nbytes = entry["shape"], entry["offset"], entry["nbytes"]
+        if (
+            not isinstance(shape, list)
+            or len(shape) > MAX_NDIM
+            or not all(_is_count(d) for d in shape)
+        ):
+            raise WireFormatError(f"{where}: shape must be at most {MAX_NDIM} non-negative ints")
+        if not _is_count(offset) or not _is_count(nbytes):
+            raise WireFormatError(f"{where}: offset and nbytes must be non-negative ints")
+        count = int(np.prod(shape, dtype=object)) if shape else 1
+        if count * dtype.itemsize != nbytes:
+            raise WireFormatError(
+                f"{where}: shape {shape} of {entry['dtype']} needs {count * dtype.itemsize} "
+                f"bytes, nbytes says {nbytes}"
+            )
+        if offset + nbytes > len(data):
+            raise WireFormatError(
+                f"{where}: bytes {offset}..{offset + nbytes} run past the data section "
+                f"of {len(data)} bytes (truncated payload?)"
+            )
+        array = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
+        arrays.append(array.reshape(shape).astype(dtype.newbyteorder("="), copy=False))
+    return arrays
+
+
+def _is_count(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _place_arrays(value: Any, arrays: list[np.ndarray]) -> Any:
+    if isinstance(value, dict):
+        if set(value) == {"$array"}:
+            index = value["$array"]
+            if not _is_count(index) or index >= len(arrays):
+                raise WireFormatError(f"body refers to array {index!r}, the table has {len(arrays)}")
+            return arrays[index]
+        return {key: _place_arrays(item, arrays) for key, item in value.items()}
+    if isinstance(value, list):
+        return [_place_arrays(item, arrays) for item in value]
+    return value
+
+
+def _error_list(error: ValidationError) -> list[dict[str, str]]:
+    return [
+        {"field": ".".join(str(p) for p in item["loc"]) or "(message)", "error": item["msg"]}
+        for item in error.errors(include_url=False, include_input=False)
+    ]
+
+
+def describe_validation_error(error: ValidationError, limit: int = 5) -> str:
+    items = _error_list(error)
+    text = "; ".join(f"{item['field']}: {item['error']}" for item in items[:limit])
+    if len(items) > limit:
+        text += f"; and {len(items) - limit} more"
+    return text

@@ -1,0 +1,331 @@
+"""The typed messages the LensDFF services exchange.
+
+Top-level messages (requests and replies) derive from `Message` and carry
+`schema_version`; the parts they are built from derive from `Part`. Unknown fields are
+refused (a misspelt field is a `bad_request`, not silently ignored). Array fields name
+their dtype, shape and frame; see `arrays.py` for what is checked and `codec.py` for how
+they travel.
+
+Frames: `*_world` is the world (table) frame, z up, metres; `T_a_b` maps points in frame b
+to frame a (`p_a = T_a_b @ p_b`); cameras use the OpenCV convention (x right, y down,
+z forward).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from lensdff.shared.arrays import ArraySpec
+
+SCHEMA_VERSION = 1
+
+# The five grasp primitives of the paper; the primitive table (joint mappings) keys on these.
+Primitive = Literal["hook", "cylindrical", "pinch", "tripod", "lumbrical"]
+PRIMITIVES: tuple[str, ...] = Primitive.__args__  # type: ignore[attr-defined]
+NUM_HAND_JOINTS = 15  # DLR/HIT Hand II: 5 fingers x (abduction, proximal, medial=distal)
+
+# ---- array field types: dtype, shape, frame -----------------------------------------
+RGBImage = Annotated[np.ndarray, ArraySpec("uint8", ("H", "W", 3))]
+DepthImage = Annotated[np.ndarray, ArraySpec("float32", ("H", "W"), finite=True)]
+Intrinsics = Annotated[np.ndarray, ArraySpec("float64", (3, 3), finite=True)]
+Pose = Annotated[np.ndarray, ArraySpec("float64", (4, 4), finite=True)]
+Points = Annotated[np.ndarray, ArraySpec("float32", ("N", 3), finite=True)]
+Colors = Annotated[np.ndarray, ArraySpec("uint8", ("N", 3))]
+Features = Annotated[np.ndarray, ArraySpec("float32", ("N", "D"), finite=True)]
+FeatureVector = Annotated[np.ndarray, ArraySpec("float32", ("D",), finite=True)]
+JointVector = Annotated[np.ndarray, ArraySpec("float64", (NUM_HAND_JOINTS,), finite=True)]
+Bytes1D = Annotated[np.ndarray, ArraySpec("uint8", ("N",))]
+Mask = Annotated[np.ndarray, ArraySpec("bool", ("H", "W"))]
+
+ROTATION_TOLERANCE = 1e-4  # max |R^T R - I| entry accepted for a rigid transform
+
+
+def check_rigid(T: np.ndarray, name: str) -> np.ndarray:
+    """A homogeneous rigid transform: orthonormal right-handed rotation, last row 0 0 0 1."""
+    R = T[:3, :3]
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=ROTATION_TOLERANCE):
+        raise ValueError(f"{name}: last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    if np.abs(R.T @ R - np.eye(3)).max() > ROTATION_TOLERANCE or np.linalg.det(R) < 0:
+        raise ValueError(f"{name}: rotation block is not orthonormal and right-handed")
+    return T
+
+
+class Part(BaseModel):
+    """A building block of messages (not sent on its own)."""
+
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
+
+
+class Message(Part):
+    """A request or reply; the wire codec sends exactly these."""
+
+    schema_version: int = SCHEMA_VERSION
+
+    @field_validator("schema_version")
+    @classmethod
+    def _known_version(cls, value: int) -> int:
+        if value != SCHEMA_VERSION:
+            raise ValueError(
+                f"schema_version {value} is not supported; this build speaks version "
+                f"{SCHEMA_VERSION} (upgrade the older side)"
+            )
+        return value
+
+
+# ---- parts ----------------------------------------------------------------------------
+class Observation(Part):
+    """One calibrated RGB-D view."""
+
+    rgb: RGBImage
+    depth_m: DepthImage  # metres along the optical axis; 0 where the sensor has no return
+    K: Intrinsics  # pinhole intrinsics, pixels
+    T_world_camera: Pose
+    stamp_s: float | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Observation:
+        if self.depth_m.shape != self.rgb.shape[:2]:
+            raise ValueError(
+                f"depth_m has shape {self.depth_m.shape} but rgb is {self.rgb.shape[:2]}"
+            )
+        if self.depth_m.size == 0:
+            raise ValueError("the images are empty (0 pixels)")
+        if (self.depth_m < 0).any():
+            raise ValueError("depth_m has negative values; use 0 for missing depth")
+        if self.K[0, 0] <= 0 or self.K[1, 1] <= 0 or not np.allclose(self.K[2], [0, 0, 1]):
+            raise ValueError("K must have positive focal lengths and last row [0, 0, 1]")
+        check_rigid(self.T_world_camera, "T_world_camera")
+        return self
+
+
+class ObjectCloud(Part):
+    """Points of one object in the world frame with per-point raw vision features."""
+
+    points_world: Points
+    normals_world: Points  # unit normals, (N, 3)
+    colors_rgb: Colors
+    features: Features  # raw (un-aligned) vision features, (N, D)
+
+    @model_validator(mode="after")
+    def _same_length(self) -> ObjectCloud:
+        n = len(self.points_world)
+        lengths = {len(self.normals_world), len(self.colors_rgb), len(self.features)}
+        if lengths != {n}:
+            raise ValueError(
+                f"points_world has {n} rows but normals/colors/features have "
+                f"{len(self.normals_world)}/{len(self.colors_rgb)}/{len(self.features)}"
+            )
+        return self
+
+
+class Grasp(Part):
+    """A hand grasp: palm pose, open pre-shape and the closing target."""
+
+    primitive: Primitive
+    T_world_palm: Pose
+    joints_pre_rad: JointVector
+    joints_target_rad: JointVector
+    energy: float | None = None
+    demo_id: str | None = None
+
+    @model_validator(mode="after")
+    def _rigid(self) -> Grasp:
+        check_rigid(self.T_world_palm, "T_world_palm")
+        return self
+
+
+class SceneObject(Part):
+    """One object resting in a scene."""
+
+    name: str = Field(min_length=1, max_length=128)  # e.g. "mug"
+    category: str = Field(min_length=1, max_length=128)
+    seed: int = 0  # the generator's size/colour variation
+    T_world_object: Pose
+    mass_kg: float = Field(gt=0, le=100)
+    friction: float = Field(gt=0, le=10)
+
+    @model_validator(mode="after")
+    def _rigid(self) -> SceneObject:
+        check_rigid(self.T_world_object, "T_world_object")
+        return self
+
+
+class Scene(Part):
+    """A table with objects on it, deterministic for its seed."""
+
+    scene_id: str = Field(min_length=1, max_length=128)
+    seed: int
+    table_height_m: float = Field(ge=0, le=2)
+    objects: list[SceneObject] = Field(max_length=16)
+
+
+class GraspResult(Part):
+    """The outcome of one simulated grasp trial."""
+
+    held_s: float = Field(ge=0)
+    held_over_s: dict[str, bool]  # "0", "1", "2", "3" -> held longer than that many seconds
+    contacts_at_gravity: int = Field(ge=0)
+    pregrasp_penetration: bool
+
+
+class Demo(Part):
+    """A demonstration: sparse views of one object, its prompt, primitive and expert grasp."""
+
+    object_name: str = Field(min_length=1, max_length=128)
+    prompt: str = Field(min_length=1, max_length=512)
+    primitive: Primitive
+    views: list[Observation] = Field(min_length=1, max_length=32)
+    grasp: Grasp
+
+
+class DemoSummary(Part):
+    demo_id: str
+    object_name: str
+    prompt: str
+    primitive: Primitive
+    backend: str
+    feature_dim: int
+    created_s: float
+
+
+# ---- requests and replies ---------------------------------------------------------------
+class HealthRequest(Message):
+    """Empty: `{}`, or no payload at all."""
+
+
+class Health(Message):
+    service: str
+    instance_id: str
+    version: str
+    status: Literal["ok", "degraded"]
+    uptime_s: float
+    pid: int
+    prefix: str
+    verbs: list[str]
+    backends: dict[str, str]
+    workers: int
+    queue_depth: int  # requests in work or waiting
+    queue_capacity: int  # beyond this, requests are refused as `busy`
+
+
+MAX_PING_DELAY_S = 30.0
+
+
+class PingRequest(Message):
+    """Diagnostics: the service echoes `payload`, after `delay_s` (to test timeouts)."""
+
+    payload: Bytes1D = Field(default_factory=lambda: np.zeros(0, np.uint8))
+    delay_s: float = Field(default=0.0, ge=0.0, le=MAX_PING_DELAY_S)
+
+
+class PingReply(Message):
+    service: str
+    payload: Bytes1D
+
+
+ErrorCode = Literal["bad_request", "not_found", "unavailable", "busy", "timeout", "internal"]
+
+
+class ErrorReply(Message):
+    """Sent with `reply_err`; the client raises the matching typed exception."""
+
+    code: ErrorCode
+    message: str
+    service: str | None = None
+    verb: str | None = None
+    details: dict[str, Any] = Field(default_factory=dict)
+
+
+class TextRequest(Message):
+    prompts: list[Annotated[str, Field(min_length=1, max_length=512)]] = Field(
+        min_length=1, max_length=256
+    )
+
+
+class TextFeatures(Message):
+    backend: str
+    features: Features  # (n_prompts, D), unit norm
+
+
+class PerceiveRequest(Message):
+    observation: Observation
+    prompt: str = Field(min_length=1, max_length=512)
+
+
+class PerceiveReply(Message):
+    backend: str
+    cloud: ObjectCloud
+    language_feature: FeatureVector  # the prompt's text feature, (D,)
+    confidence: float = Field(ge=0, le=1)
+    bbox_xyxy: tuple[int, int, int, int]
+
+
+class DemoAddRequest(Message):
+    demo: Demo
+
+
+class DemoAddReply(Message):
+    demo: DemoSummary
+
+
+class DemoListRequest(Message):
+    primitive: Primitive | None = None
+    object_name: str | None = None
+
+
+class DemoList(Message):
+    demos: list[DemoSummary]
+
+
+class GraspRequest(Message):
+    prompt: str = Field(min_length=1, max_length=512)
+    primitive: Primitive
+    observations: list[Observation] = Field(min_length=1, max_length=32)
+    num_grasps: int = Field(default=10, ge=1, le=100)
+
+
+class GraspReply(Message):
+    grasps: list[Grasp]
+    timings_s: dict[str, float] = Field(default_factory=dict)
+
+
+class ObserveRequest(Message):
+    scene: Scene
+    view_set: Literal["demo", "test"] = "test"
+    target: str | None = None  # object name the views centre on (demo views)
+
+
+class ObserveReply(Message):
+    observations: list[Observation]
+
+
+class EvaluateRequest(Message):
+    scene: Scene
+    target: str = Field(min_length=1, max_length=128)  # the object the grasps are for
+    grasps: list[Grasp] = Field(min_length=1, max_length=1000)
+
+
+class EvaluateReply(Message):
+    results: list[GraspResult]
+
+
+def message_types() -> dict[str, type[Message]]:
+    """Every top-level message by name (the codec's type tag)."""
+    return {cls.__name__: cls for cls in _all_subclasses(Message)}
+
+
+def _all_subclasses(cls: type) -> list[type]:
+    found = []
+    for sub in cls.__subclasses__():
+        found.append(sub)
+        found.extend(_all_subclasses(sub))
+    return found
+
+
+def part_types() -> dict[str, type[Part]]:
+    return {
+        cls.__name__: cls for cls in _all_subclasses(Part) if not issubclass(cls, Message)
+    }
