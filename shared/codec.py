@@ -28,11 +28,10 @@ import struct
 from typing import Any, TypeVar
 
 import numpy as np
-from pydantic import ValidationError
-
 from lensdff.shared.arrays import MAX_NDIM, WIRE_DTYPES
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.messages import Message
+from pydantic import ValidationError
 
 MAGIC = b"LDFF"
 FRAME_VERSION = 1
@@ -137,8 +136,7 @@ def _decode_json_body(payload: bytes) -> Any:
         body = json.loads(payload.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as error:
         raise WireFormatError(
-            f"payload is neither a LensDFF frame (magic {MAGIC!r}) nor valid UTF-8 JSON: "
-            f"{error}"
+            f"payload is neither a LensDFF frame (magic {MAGIC!r}) nor valid UTF-8 JSON: {error}"
         ) from None
     if not isinstance(body, dict):
         raise WireFormatError(f"a JSON message must be an object, got {type(body).__name__}")
@@ -221,7 +219,9 @@ def _place_arrays(value: Any, arrays: list[np.ndarray]) -> Any:
         if set(value) == {"$array"}:
             index = value["$array"]
             if not _is_count(index) or index >= len(arrays):
-                raise WireFormatError(f"body refers to array {index!r}, the table has {len(arrays)}")
+                raise WireFormatError(
+                    f"body refers to array {index!r}, the table has {len(arrays)}"
+                )
             return arrays[index]
         return {key: _place_arrays(item, arrays) for key, item in value.items()}
     if isinstance(value, list):

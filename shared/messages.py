@@ -16,9 +16,8 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
-
 from lensdff.shared.arrays import ArraySpec
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 SCHEMA_VERSION = 1
 
@@ -326,6 +325,4 @@ def _all_subclasses(cls: type) -> list[type]:
 
 
 def part_types() -> dict[str, type[Part]]:
-    return {
-        cls.__name__: cls for cls in _all_subclasses(Part) if not issubclass(cls, Message)
-    }
+    return {cls.__name__: cls for cls in _all_subclasses(Part) if not issubclass(cls, Message)}

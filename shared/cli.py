@@ -1,0 +1,223 @@
+"""The `lensdff` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from lensdff.shared import __version__
+from lensdff.shared.client import Client
+from lensdff.shared.config import (
+    DEFAULT_ROUTER_PORT,
+    add_runtime_arguments,
+    parse_size,
+    runtime_settings,
+)
+from lensdff.shared.errors import LensdffError
+from lensdff.shared.keys import SERVICES
+from lensdff.shared.messages import Health, PingReply, PingRequest, message_types, part_types
+from lensdff.shared.runtime import configure_logging
+from lensdff.shared.stack import LocalStack, default_run_dir, stack_env
+
+
+def _runtime_parent() -> argparse.ArgumentParser:
+    parent = argparse.ArgumentParser(add_help=False)
+    add_runtime_arguments(parent)
+    return parent
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="lensdff", description="LensDFF few-shot dexterous grasping services"
+    )
+    parser.add_argument("--version", action="version", version=f"lensdff {__version__}")
+    commands = parser.add_subparsers(dest="command", required=True)
+    runtime = _runtime_parent()
+
+    stack = commands.add_parser("stack", help="the local stack: router + four services")
+    stack_commands = stack.add_subparsers(dest="stack_command", required=True)
+    up = stack_commands.add_parser("up", help="start router and services as processes")
+    up.add_argument("--port", type=int, default=DEFAULT_ROUTER_PORT, help="router TCP port")
+    up.add_argument("--prefix", default=None, help="key prefix (default lensdff)")
+    up.add_argument("--services", default=",".join(SERVICES), help="comma-separated subset")
+    up.add_argument("--timeout-s", type=float, default=180.0, help="wait this long for health")
+    for name in ("down", "status"):
+        stack_commands.add_parser(name, help=f"{name} the local stack")
+    for sub in stack_commands.choices.values():
+        sub.add_argument("--run-dir", type=Path, default=None, help="default ~/.lensdff/stack")
+
+    health = commands.add_parser(
+        "health", parents=[runtime], help="each service's health and round-trip time"
+    )
+    health.add_argument("services", nargs="*", default=list(SERVICES))
+    health.add_argument("--timeout-s", type=float, default=3.0)
+    health.add_argument("--json", action="store_true", help="print the replies as JSON")
+
+    ping = commands.add_parser(
+        "ping", parents=[runtime], help="round trips of a payload to one service"
+    )
+    ping.add_argument("service", choices=SERVICES)
+    ping.add_argument("--size", default="1KB", help="payload size, e.g. 1KB, 1MB, 10MiB")
+    ping.add_argument("--count", type=int, default=10)
+    ping.add_argument("--timeout-s", type=float, default=10.0)
+
+    schema = commands.add_parser("schema", help="JSON Schema of every message")
+    schema.add_argument("names", nargs="*", help="only these messages/parts")
+
+    commands.add_parser("router", help="run the embedded zenoh router (see lensdff-router)")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["router"]:
+        from lensdff.shared.router import main as router_main
+
+        return router_main(argv[1:])
+    args = build_parser().parse_args(argv)
+    configure_logging("WARNING", "lensdff")
+    try:
+        if args.command == "stack":
+            return _stack(args)
+        if args.command == "health":
+            return _health(args)
+        if args.command == "ping":
+            return _ping(args)
+        if args.command == "schema":
+            return _schema(args)
+    except LensdffError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    return 2
+
+
+def _stack(args: argparse.Namespace) -> int:
+    run_dir = args.run_dir or default_run_dir()
+    existing = LocalStack.load(run_dir)
+    if args.stack_command == "up":
+        if existing is not None and any(p.alive() for p in existing.processes.values()):
+            print(f"the stack in {run_dir} is already up (`lensdff stack down` stops it)")
+            return _print_status(existing)
+        stack = LocalStack(
+            run_dir=run_dir,
+            port=args.port,
+            prefix=args.prefix or "lensdff",
+            services=tuple(s.strip() for s in args.services.split(",") if s.strip()),
+        )
+        print(f"starting router on {stack.endpoint} and {', '.join(stack.services)} ...")
+        started = time.monotonic()
+        try:
+            stack.up(timeout_s=args.timeout_s)
+        except LensdffError:
+            stack.down()
+            raise
+        print(f"stack up in {time.monotonic() - started:.1f} s; logs in {run_dir}")
+        if stack.endpoint != f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}" or stack.prefix != "lensdff":
+            exports = " ".join(f"{k}={v}" for k, v in stack_env(stack).items())
+            print(f"other shells reach it with: export {exports}")
+        return 0
+    if existing is None:
+        print(f"no stack in {run_dir}")
+        return 0 if args.stack_command == "down" else 1
+    if args.stack_command == "down":
+        stopped = existing.down()
+        print(f"stopped {', '.join(stopped) if stopped else 'nothing (all had exited)'}")
+        return 0
+    return _print_status(existing)
+
+
+def _print_status(stack: LocalStack) -> int:
+    all_alive = True
+    for name, process in stack.processes.items():
+        alive = process.alive()
+        all_alive &= alive
+        print(
+            f"{name:<11} pid {process.pid:<8} {'running' if alive else 'EXITED':<8} "
+            f"{process.log_path}"
+        )
+    return 0 if all_alive and stack.processes else 1
+
+
+def _health(args: argparse.Namespace) -> int:
+    settings = runtime_settings(args, connect_timeout_s=5.0)
+    replies: dict[str, dict[str, object]] = {}
+    missing = 0
+    with Client.connect(settings) as client:
+        if not args.json:
+            print(
+                f"{'service':<11} {'status':<8} {'rtt ms':>7} {'uptime s':>9} "
+                f"{'queue':>7}  version  backends"
+            )
+        for service in args.services:
+            started = time.perf_counter()
+            try:
+                reply = client.request(service, "health", timeout_s=args.timeout_s)
+            except LensdffError as error:
+                missing += 1
+                replies[service] = {"error": error.code, "message": error.message}
+                if not args.json:
+                    print(f"{service:<11} {'MISSING':<8} {'-':>7} {'-':>9} {'-':>7}  {error}")
+                continue
+            rtt_ms = (time.perf_counter() - started) * 1000
+            assert isinstance(reply, Health)
+            replies[service] = {**reply.model_dump(mode="json"), "rtt_ms": rtt_ms}
+            if not args.json:
+                backends = ", ".join(f"{k}={v}" for k, v in reply.backends.items()) or "-"
+                queue = f"{reply.queue_depth}/{reply.queue_capacity}"
+                print(
+                    f"{service:<11} {reply.status:<8} {rtt_ms:>7.2f} {reply.uptime_s:>9.1f} "
+                    f"{queue:>7}  {reply.version:<8} {backends}"
+                )
+    if args.json:
+        print(json.dumps(replies, indent=2))
+    return 1 if missing else 0
+
+
+def _ping(args: argparse.Namespace) -> int:
+    size = parse_size(args.size)
+    settings = runtime_settings(args, connect_timeout_s=5.0)
+    request = PingRequest(payload=np.random.default_rng(0).integers(0, 256, size, np.uint8))
+    times_ms = []
+    with Client.connect(settings) as client:
+        for _ in range(max(1, args.count)):
+            started = time.perf_counter()
+            reply = client.request(args.service, "ping", request, timeout_s=args.timeout_s)
+            times_ms.append((time.perf_counter() - started) * 1000)
+            assert isinstance(reply, PingReply)
+            if not np.array_equal(reply.payload, request.payload):
+                print("error: the echoed payload differs from what was sent", file=sys.stderr)
+                return 1
+    median_ms = statistics.median(times_ms)
+    throughput = 2 * size / (median_ms / 1000) / 1e6 if size else 0.0
+    print(
+        f"{args.service}: {len(times_ms)} round trips of {size} bytes: median {median_ms:.2f} ms, "
+        f"min {min(times_ms):.2f} ms, max {max(times_ms):.2f} ms, {throughput:.1f} MB/s both ways"
+    )
+    print(f"rtt_median_ms={median_ms:.3f} size_bytes={size} count={len(times_ms)}")
+    return 0
+
+
+def _schema(args: argparse.Namespace) -> int:
+    catalogue = {**part_types(), **message_types()}
+    names = args.names or sorted(catalogue)
+    unknown = [name for name in names if name not in catalogue]
+    if unknown:
+        raise ValueError(
+            f"unknown message {', '.join(unknown)}; known: {', '.join(sorted(catalogue))}"
+        )
+    schemas = {name: catalogue[name].model_json_schema() for name in names}
+    print(json.dumps(schemas, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

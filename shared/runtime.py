@@ -1,0 +1,282 @@
+"""The service runtime every LensDFF service is built on.
+
+A `Service` opens a Zenoh session (retrying until the router is up), declares one
+queryable per verb at `<prefix>/<service>/<verb>` and a liveliness token, and answers:
+
+* Zenoh's callback thread only admits a query: it is handed to a bounded worker pool, or
+  refused at once with a typed `busy` error when the queue is full (never blocked).
+* A worker checks the payload size before decoding, decodes with the wire codec, calls
+  the handler, and replies; every failure becomes a typed error sent with `reply_err`.
+  Each query is always finished (`with query:`), so no caller waits for its timeout.
+* SIGTERM/SIGINT stop admitting work, give in-flight requests `shutdown_grace_s`, then
+  close the session.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import threading
+import time
+import uuid
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, ClassVar
+
+import zenoh
+from lensdff.shared import __version__
+from lensdff.shared.codec import ENCODING_JSON, decode, encode
+from lensdff.shared.config import RuntimeSettings, add_runtime_arguments, runtime_settings
+from lensdff.shared.errors import BadRequestError, BusyError, InternalError, LensdffError
+from lensdff.shared.keys import KeySpace
+from lensdff.shared.messages import ErrorReply, Health, HealthRequest, PingReply, PingRequest
+from lensdff.shared.session import open_session
+from lensdff.shared.verbs import VerbContract, contract
+
+log = logging.getLogger(__name__)
+
+Handler = Callable[[Any], Any]
+
+
+def error_payload(error: LensdffError) -> bytes:
+    reply = ErrorReply(
+        code=error.code,  # type: ignore[arg-type]
+        message=error.message,
+        service=error.service,
+        verb=error.verb,
+        details=error.details,
+    )
+    return reply.model_dump_json().encode()
+
+
+class Service:
+    """Base of the four services: subclasses set `name` and `serve()` their verbs."""
+
+    name: ClassVar[str]
+
+    def __init__(self, settings: RuntimeSettings) -> None:
+        self.settings = settings
+        self.keys = KeySpace(settings.prefix)
+        self.instance_id = uuid.uuid4().hex[:12]
+        self._handlers: dict[str, tuple[VerbContract, Handler]] = {}
+        self._started = time.monotonic()
+        self._capacity = settings.workers + settings.queue_size
+        self._in_flight = 0
+        self._in_flight_changed = threading.Condition()
+        self._stop = threading.Event()
+        self._executor: ThreadPoolExecutor | None = None
+        self.serve("health", self._health)
+        self.serve("ping", self._ping)
+
+    # ---- what subclasses use ------------------------------------------------------
+    def serve(self, verb: str, handler: Handler) -> None:
+        """Answer `verb` (its contract is in verbs.py) with `handler(request) -> reply`."""
+        self._handlers[verb] = (contract(self.name, verb), handler)
+
+    def backends(self) -> dict[str, str]:
+        """Backend names for health (e.g. the vision-language model in use)."""
+        return {}
+
+    @property
+    def stopping(self) -> threading.Event:
+        return self._stop
+
+    # ---- lifecycle ----------------------------------------------------------------
+    def request_stop(self) -> None:
+        self._stop.set()
+
+    def run(self) -> None:
+        """Serve until SIGTERM/SIGINT (or `request_stop()`)."""
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGTERM, signal.SIGINT):
+                signal.signal(signum, lambda *_: self._stop.set())
+        try:
+            session = open_session(self.settings.zenoh, stop=self._stop)
+        except LensdffError:
+            if self._stop.is_set():
+                return
+            raise
+        self._executor = ThreadPoolExecutor(
+            self.settings.workers, thread_name_prefix=f"{self.name}-worker"
+        )
+        declared: list[Any] = []
+        try:
+            for verb, (verb_contract, handler) in self._handlers.items():
+                key = self.keys.verb(self.name, verb)
+                declared.append(
+                    session.declare_queryable(
+                        key, self._admitter(key, verb_contract, handler), complete=True
+                    )
+                )
+            declared.append(
+                session.liveliness().declare_token(
+                    self.keys.liveliness(self.name, self.instance_id)
+                )
+            )
+            log.info(
+                "%s %s serving %s under %s/%s (workers=%d, queue=%d)",
+                self.name,
+                self.instance_id,
+                ", ".join(sorted(self._handlers)),
+                self.settings.prefix,
+                self.name,
+                self.settings.workers,
+                self.settings.queue_size,
+            )
+            self._stop.wait()
+            log.info("%s stopping", self.name)
+        finally:
+            for entity in reversed(declared):
+                entity.undeclare()
+            self._drain(self.settings.shutdown_grace_s)
+            self._executor.shutdown(wait=False, cancel_futures=True)
+            session.close()
+            log.info("%s stopped", self.name)
+
+    def _drain(self, grace_s: float) -> None:
+        deadline = time.monotonic() + grace_s
+        with self._in_flight_changed:
+            while self._in_flight and time.monotonic() < deadline:
+                self._in_flight_changed.wait(timeout=max(0.0, deadline - time.monotonic()))
+            if self._in_flight:
+                log.warning("%d requests still in flight at shutdown", self._in_flight)
+
+    # ---- the query path -------------------------------------------------------------
+    def _admitter(
+        self, key: str, verb_contract: VerbContract, handler: Handler
+    ) -> Callable[[zenoh.Query], None]:
+        def admit(query: zenoh.Query) -> None:  # runs on Zenoh's thread: must not block
+            if verb_contract.inline:
+                self._answer(query, key, verb_contract, handler)
+                return
+            with self._in_flight_changed:
+                admitted = self._in_flight < self._capacity and not self._stop.is_set()
+                if admitted:
+                    self._in_flight += 1
+            if not admitted:
+                with query:
+                    query.reply_err(
+                        error_payload(
+                            BusyError(
+                                f"{self.name} is at capacity ({self._capacity} requests in work "
+                                "or queued); retry later or add workers (LENSDFF_WORKERS)",
+                                service=self.name,
+                                verb=verb_contract.name,
+                            )
+                        ),
+                        encoding=ENCODING_JSON,
+                    )
+                return
+            assert self._executor is not None
+            self._executor.submit(self._work, query, key, verb_contract, handler)
+
+        return admit
+
+    def _work(
+        self, query: zenoh.Query, key: str, verb_contract: VerbContract, handler: Handler
+    ) -> None:
+        try:
+            self._answer(query, key, verb_contract, handler)
+        finally:
+            with self._in_flight_changed:
+                self._in_flight -= 1
+                self._in_flight_changed.notify_all()
+
+    def _answer(
+        self, query: zenoh.Query, key: str, verb_contract: VerbContract, handler: Handler
+    ) -> None:
+        verb = verb_contract.name
+        with query:
+            try:
+                payload = query.payload
+                size = len(payload) if payload is not None else 0
+                limit = self.settings.payload_limit(verb, verb_contract.max_payload_bytes)
+                if size > limit:
+                    raise BadRequestError(
+                        f"payload of {size} bytes exceeds the {limit}-byte limit of "
+                        f"{self.name}/{verb} (configurable with LENSDFF_MAX_PAYLOAD)"
+                    )
+                request = decode(
+                    payload.to_bytes() if payload is not None else b"", verb_contract.request
+                )
+                reply = handler(request)
+                if not isinstance(reply, verb_contract.reply):
+                    raise InternalError(
+                        f"handler returned {type(reply).__name__}, expected "
+                        f"{verb_contract.reply.__name__}"
+                    )
+                body, encoding = encode(reply)
+                query.reply(key, body, encoding=encoding)
+            except LensdffError as error:
+                error.service = error.service or self.name
+                error.verb = error.verb or verb
+                if not isinstance(error, BadRequestError):
+                    log.warning("%s/%s: %s", self.name, verb, error)
+                query.reply_err(error_payload(error), encoding=ENCODING_JSON)
+            except Exception as error:  # a bug: report it typed, keep serving
+                log.exception("%s/%s failed", self.name, verb)
+                internal = InternalError(
+                    f"{type(error).__name__}: {error} (see the {self.name} log)",
+                    service=self.name,
+                    verb=verb,
+                )
+                query.reply_err(error_payload(internal), encoding=ENCODING_JSON)
+
+    # ---- common verbs ---------------------------------------------------------------
+    def _health(self, _request: HealthRequest) -> Health:
+        return Health(
+            service=self.name,
+            instance_id=self.instance_id,
+            version=__version__,
+            status="ok",
+            uptime_s=time.monotonic() - self._started,
+            pid=os.getpid(),
+            prefix=self.settings.prefix,
+            verbs=sorted(self._handlers),
+            backends=self.backends(),
+            workers=self.settings.workers,
+            queue_depth=self._in_flight,
+            queue_capacity=self._capacity,
+        )
+
+    def _ping(self, request: PingRequest) -> PingReply:
+        if request.delay_s:
+            self._stop.wait(request.delay_s)
+        return PingReply(service=self.name, payload=request.payload)
+
+
+def configure_logging(level: str, name: str) -> None:
+    logging.basicConfig(
+        level=getattr(logging, level, logging.INFO),
+        format=f"%(asctime)s {name} %(levelname)s %(name)s: %(message)s",
+    )
+
+
+def run_service(
+    service_type: type[Service],
+    argv: Sequence[str] | None = None,
+    add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+) -> int:
+    """Console-script entry point: parse flags and environment, serve until stopped."""
+    parser = argparse.ArgumentParser(
+        prog=f"lensdff-{service_type.name}",
+        description=f"LensDFF {service_type.name} service",
+    )
+    add_runtime_arguments(parser)
+    if add_arguments is not None:
+        add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        # Services retry forever by default: they may start before the router.
+        settings = runtime_settings(args, connect_timeout_s=0)
+    except ValueError as error:
+        parser.error(str(error))
+    configure_logging(settings.log_level, service_type.name)
+    try:
+        service_type(settings).run()
+    except LensdffError as error:
+        log.error("%s", error)
+        return 1
+    return 0

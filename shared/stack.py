@@ -1,0 +1,268 @@
+"""The local stack: an embedded Zenoh router and the four services as separate OS processes.
+
+`lensdff stack up` / `stack down` use it, and so does the integration-test fixture, so
+the tests run exactly what a user runs. Each process logs to `<run_dir>/<name>.log`; the
+state file `<run_dir>/stack.json` lets a later command find and stop them.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import psutil
+from lensdff.shared.client import Client
+from lensdff.shared.config import DEFAULT_ROUTER_PORT, RuntimeSettings, ZenohSettings
+from lensdff.shared.errors import LensdffError, UnavailableError
+from lensdff.shared.keys import DEFAULT_PREFIX, SERVICES
+from lensdff.shared.messages import Health
+
+log = logging.getLogger(__name__)
+
+STATE_FILE = "stack.json"
+ROUTER = "router"
+
+
+def default_run_dir() -> Path:
+    home = Path(os.environ.get("LENSDFF_HOME", Path.home() / ".lensdff"))
+    return home / "stack"
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _command(name: str, endpoint: str) -> list[str]:
+    if name == ROUTER:
+        return [sys.executable, "-m", "lensdff.shared.router", "--listen", endpoint]
+    return [sys.executable, "-m", f"lensdff.{name}.service"]
+
+
+@dataclass
+class StackProcess:
+    name: str
+    pid: int
+    started_at: float  # psutil create_time, so a reused pid is never mistaken for ours
+    log_path: str
+
+    def alive(self) -> bool:
+        try:
+            process = psutil.Process(self.pid)
+            return (
+                abs(process.create_time() - self.started_at) < 1.0
+                and process.status() != psutil.STATUS_ZOMBIE
+            )
+        except psutil.NoSuchProcess:
+            return False
+
+
+@dataclass
+class LocalStack:
+    run_dir: Path
+    port: int = DEFAULT_ROUTER_PORT
+    prefix: str = DEFAULT_PREFIX
+    services: tuple[str, ...] = SERVICES
+    env: dict[str, str] = field(default_factory=dict)  # extra environment for the services
+    processes: dict[str, StackProcess] = field(default_factory=dict)
+    # Popen handles exist only in the process that started the children (they reap them).
+    _popens: dict[str, subprocess.Popen[bytes]] = field(
+        init=False, default_factory=dict, repr=False
+    )
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.port}"
+
+    def client_settings(self) -> RuntimeSettings:
+        return RuntimeSettings(
+            prefix=self.prefix, zenoh=ZenohSettings(connect=[self.endpoint], connect_timeout_s=10)
+        )
+
+    def connect(self) -> Client:
+        return Client.connect(self.client_settings())
+
+    def process_env(self) -> dict[str, str]:
+        env = dict(os.environ)
+        env.update(
+            LENSDFF_ZENOH_MODE="client",
+            LENSDFF_ZENOH_CONNECT=self.endpoint,
+            LENSDFF_PREFIX=self.prefix,
+            PYTHONUNBUFFERED="1",
+        )
+        env.update(self.env)
+        return env
+
+    # ---- start --------------------------------------------------------------------
+    def up(self, timeout_s: float = 120.0) -> dict[str, Health]:
+        """Start router and services (detached), wait until every service is healthy."""
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        running = [p.name for p in self.processes.values() if p.alive()]
+        if running:
+            raise RuntimeError(f"stack in {self.run_dir} already runs {', '.join(running)}")
+        self.start(ROUTER)
+        self._wait_port(timeout_s=15.0)
+        for service in self.services:
+            self.start(service)
+        return self.wait_healthy(timeout_s)
+
+    def start(self, name: str) -> StackProcess:
+        """Start (or restart) one process of the stack."""
+        log_path = self.run_dir / f"{name}.log"
+        with open(log_path, "ab") as log_file:
+            popen = subprocess.Popen(
+                _command(name, self.endpoint),
+                env=self.process_env(),
+                stdin=subprocess.DEVNULL,
+                stdout=log_file,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,  # outlives `stack up`; Ctrl-C in a shell spares it
+            )
+        process = StackProcess(
+            name, popen.pid, psutil.Process(popen.pid).create_time(), str(log_path)
+        )
+        self._popens[name] = popen
+        self.processes[name] = process
+        self.save()
+        return process
+
+    def _wait_port(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self._check_exited([ROUTER])
+            try:
+                with socket.create_connection(("127.0.0.1", self.port), timeout=0.5):
+                    return
+            except OSError:
+                time.sleep(0.05)
+        raise UnavailableError(f"router did not listen on port {self.port} within {timeout_s} s")
+
+    def _check_exited(self, names: Iterable[str]) -> None:
+        for name in names:
+            process = self.processes.get(name)
+            if process is not None and not process.alive():
+                raise UnavailableError(
+                    f"{name} exited during start-up; last lines of {process.log_path}:\n"
+                    + tail(process.log_path)
+                )
+
+    def wait_healthy(
+        self, timeout_s: float = 120.0, services: Iterable[str] | None = None
+    ) -> dict[str, Health]:
+        wanted = list(services or self.services)
+        healthy: dict[str, Health] = {}
+        deadline = time.monotonic() + timeout_s
+        with self.connect() as client:
+            while len(healthy) < len(wanted):
+                self._check_exited(name for name in wanted if name not in healthy)
+                for service in wanted:
+                    if service in healthy:
+                        continue
+                    try:
+                        reply = client.request(service, "health", timeout_s=2.0)
+                        assert isinstance(reply, Health)
+                        healthy[service] = reply
+                    except LensdffError:
+                        pass
+                if len(healthy) < len(wanted):
+                    if time.monotonic() > deadline:
+                        missing = [s for s in wanted if s not in healthy]
+                        raise UnavailableError(
+                            f"not healthy within {timeout_s:g} s: {', '.join(missing)}"
+                        )
+                    time.sleep(0.1)
+        return healthy
+
+    # ---- stop ---------------------------------------------------------------------
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        process = self.processes[name]
+        if process.alive():
+            os.kill(process.pid, sig)
+        self._reap(name, timeout_s=10.0)
+
+    def down(self, timeout_s: float = 15.0) -> list[str]:
+        """SIGTERM the services, then the router; SIGKILL what outlives `timeout_s`."""
+        services = [name for name in self.processes if name != ROUTER]
+        routers = [ROUTER] if ROUTER in self.processes else []
+        stopped = []
+        for group in (services, routers):  # services leave while the router is still up
+            for name in group:
+                if self.processes[name].alive():
+                    os.kill(self.processes[name].pid, signal.SIGTERM)
+                    stopped.append(name)
+            deadline = time.monotonic() + timeout_s
+            for name in group:
+                if not self._reap(name, timeout_s=max(0.1, deadline - time.monotonic())):
+                    log.warning("%s did not stop on SIGTERM; killing it", name)
+                    os.kill(self.processes[name].pid, signal.SIGKILL)
+                    self._reap(name, timeout_s=5.0)
+        self.processes.clear()
+        self.save()
+        return stopped
+
+    def _reap(self, name: str, timeout_s: float) -> bool:
+        popen = self._popens.get(name)
+        if popen is not None:
+            try:
+                popen.wait(timeout=timeout_s)
+                return True
+            except subprocess.TimeoutExpired:
+                return False
+        deadline = time.monotonic() + timeout_s
+        while self.processes[name].alive():
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.05)
+        return True
+
+    # ---- state file ---------------------------------------------------------------
+    def save(self) -> None:
+        state = {
+            "port": self.port,
+            "prefix": self.prefix,
+            "services": list(self.services),
+            "env": self.env,
+            "processes": {name: asdict(p) for name, p in self.processes.items()},
+        }
+        path = self.run_dir / STATE_FILE
+        temporary = path.with_suffix(".tmp")
+        temporary.write_text(json.dumps(state, indent=2))
+        temporary.replace(path)
+
+    @classmethod
+    def load(cls, run_dir: Path) -> LocalStack | None:
+        path = run_dir / STATE_FILE
+        if not path.exists():
+            return None
+        state = json.loads(path.read_text())
+        return cls(
+            run_dir=run_dir,
+            port=state["port"],
+            prefix=state["prefix"],
+            services=tuple(state["services"]),
+            env=state.get("env", {}),
+            processes={name: StackProcess(**fields) for name, fields in state["processes"].items()},
+        )
+
+
+def tail(path: str | Path, lines: int = 20) -> str:
+    try:
+        text = Path(path).read_text(errors="replace")
+    except OSError:
+        return "(no log)"
+    return "\n".join(text.splitlines()[-lines:])
+
+
+def stack_env(stack: LocalStack) -> Mapping[str, str]:
+    """The environment a shell needs to talk to this stack (printed by `stack up`)."""
+    return {"LENSDFF_ZENOH_CONNECT": stack.endpoint, "LENSDFF_PREFIX": stack.prefix}

@@ -1,0 +1,62 @@
+"""The contract of every verb: which message it takes, which it returns, its payload limit.
+
+Services register handlers against these contracts and the client looks them up, so a
+caller needs no service code to know the types. A verb is listed here only once a service
+really serves it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from lensdff.shared.keys import SERVICES
+from lensdff.shared.messages import Health, HealthRequest, Message, PingReply, PingRequest
+
+
+@dataclass(frozen=True)
+class VerbContract:
+    name: str
+    request: type[Message]
+    reply: type[Message]
+    summary: str
+    max_payload_bytes: int  # default limit; LENSDFF_MAX_PAYLOAD overrides per verb
+    # Answered on Zenoh's callback thread: only for verbs that never block (health).
+    inline: bool = False
+
+
+KiB = 1024
+MiB = 1024 * KiB
+
+COMMON_VERBS: tuple[VerbContract, ...] = (
+    VerbContract(
+        "health",
+        HealthRequest,
+        Health,
+        "status, version, uptime, backends and queue depth (plain JSON; works with curl)",
+        max_payload_bytes=64 * KiB,
+        inline=True,
+    ),
+    VerbContract(
+        "ping",
+        PingRequest,
+        PingReply,
+        "echo a payload, optionally after a delay: measures the link, tests timeouts",
+        max_payload_bytes=64 * MiB,
+    ),
+)
+
+# Service-specific verbs are added here as the services gain them.
+SERVICE_VERBS: dict[str, tuple[VerbContract, ...]] = {service: () for service in SERVICES}
+
+
+def contracts(service: str) -> dict[str, VerbContract]:
+    if service not in SERVICE_VERBS:
+        raise KeyError(f"unknown service {service!r}; services are {', '.join(SERVICES)}")
+    return {verb.name: verb for verb in (*COMMON_VERBS, *SERVICE_VERBS[service])}
+
+
+def contract(service: str, verb: str) -> VerbContract:
+    table = contracts(service)
+    if verb not in table:
+        raise KeyError(f"{service} has no verb {verb!r}; it serves {', '.join(sorted(table))}")
+    return table[verb]
