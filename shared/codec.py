@@ -67,15 +67,22 @@ def _lift_arrays(value: Any, arrays: list[np.ndarray]) -> Any:
     return value
 
 
-def has_arrays(message: Message) -> bool:
-    arrays: list[np.ndarray] = []
-    _lift_arrays(message.model_dump(mode="python"), arrays)
-    return bool(arrays)
-
-
 def encode_frame(message: Message) -> bytes:
     arrays: list[np.ndarray] = []
     body = _lift_arrays(message.model_dump(mode="python"), arrays)
+    return _frame(type(message).__name__, body, arrays)
+
+
+def encode(message: Message) -> tuple[bytes, str]:
+    """The payload and its Zenoh encoding: plain JSON when the message has no arrays."""
+    arrays: list[np.ndarray] = []
+    body = _lift_arrays(message.model_dump(mode="python"), arrays)
+    if arrays:
+        return _frame(type(message).__name__, body, arrays), ENCODING_FRAME
+    return message.model_dump_json().encode(), ENCODING_JSON
+
+
+def _frame(type_name: str, body: Any, arrays: list[np.ndarray]) -> bytes:
     table = []
     chunks: list[bytes | memoryview] = []
     offset = 0
@@ -84,34 +91,23 @@ def encode_frame(message: Message) -> bytes:
         if wire is None:
             raise TypeError(f"dtype {array.dtype} cannot travel on the wire")
         little = np.ascontiguousarray(array, dtype=np.dtype(wire))
-        data = memoryview(little).cast("B") if little.nbytes else b""
         table.append(
             {"dtype": wire, "shape": list(little.shape), "offset": offset, "nbytes": little.nbytes}
         )
-        chunks.append(data)
+        if little.nbytes:
+            chunks.append(memoryview(little).cast("B"))
         pad = _pad(little.nbytes)
         if pad:
             chunks.append(bytes(pad))
         offset += little.nbytes + pad
     header = json.dumps(
-        {"type": type(message).__name__, "body": body, "arrays": table},
+        {"type": type_name, "body": body, "arrays": table},
         separators=(",", ":"),
         allow_nan=False,
     ).encode()
     prefix = _PREFIX.pack(MAGIC, FRAME_VERSION, 0, len(header))
     head_pad = bytes(_pad(len(prefix) + len(header)))
     return b"".join([prefix, header, head_pad, *chunks])
-
-
-def encode_json(message: Message) -> bytes:
-    return message.model_dump_json().encode()
-
-
-def encode(message: Message) -> tuple[bytes, str]:
-    """The payload and its Zenoh encoding: plain JSON when the message has no arrays."""
-    if has_arrays(message):
-        return encode_frame(message), ENCODING_FRAME
-    return encode_json(message), ENCODING_JSON
 
 
 def decode(payload: bytes, expected: type[M]) -> M:

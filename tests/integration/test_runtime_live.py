@@ -1,0 +1,282 @@
+"""The service runtime over the real stack: router and services as separate processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from conftest import make_stack
+from lensdff.shared import codec
+from lensdff.shared import messages as m
+from lensdff.shared.client import Client
+from lensdff.shared.errors import (
+    BadRequestError,
+    BusyError,
+    LensdffError,
+    RequestTimeoutError,
+    UnavailableError,
+)
+from lensdff.shared.keys import SERVICES
+from lensdff.shared.stack import LocalStack
+
+pytestmark = pytest.mark.slow
+
+
+def test_every_service_is_healthy_and_alive(stack: LocalStack, client: Client) -> None:
+    for service in SERVICES:
+        health = client.request(service, "health")
+        assert isinstance(health, m.Health)
+        assert health.service == service and health.status == "ok"
+        assert health.prefix == stack.prefix
+        assert {"health", "ping"} <= set(health.verbs)
+        assert health.pid == stack.processes[service].pid
+    tokens = client.session.liveliness().get(client.keys.liveliness_all(), timeout=2)
+    alive = {str(reply.ok.key_expr).split("/")[-2] for reply in tokens if reply.ok}
+    assert alive == set(SERVICES)
+
+
+def test_plain_json_health_works_like_curl(client: Client) -> None:
+    """What the REST plugin forwards: a JSON (or empty) body in, a JSON body out."""
+    for body in (b"", b"{}", b'{"schema_version": 1}'):
+        replies = list(
+            client.session.get(client.keys.verb("planner", "health"), payload=body, timeout=3)
+        )
+        assert replies and replies[0].ok is not None
+        assert str(replies[0].ok.encoding).startswith("application/json")
+        assert m.Health.model_validate_json(replies[0].ok.payload.to_bytes()).service == "planner"
+
+
+@pytest.mark.parametrize("size", [1_000, 1_000_000, 10_000_000])
+def test_ping_echoes_payloads(client: Client, size: int) -> None:
+    payload = np.random.default_rng(size).integers(0, 256, size, np.uint8)
+    reply = client.request("distill", "ping", m.PingRequest(payload=payload), timeout_s=20)
+    assert isinstance(reply, m.PingReply) and reply.service == "distill"
+    assert np.array_equal(reply.payload, payload)
+
+
+def test_unknown_key_is_unavailable_at_once(stack: LocalStack) -> None:
+    with Client.connect(stack.client_settings()) as other:
+        other.keys = type(other.keys)(stack.prefix + "-nobody")
+        started = time.monotonic()
+        with pytest.raises(UnavailableError, match="no planner service answered"):
+            other.request("planner", "health", timeout_s=5)
+        assert time.monotonic() - started < 2
+
+
+def _malformed_payloads(count: int) -> list[bytes]:
+    """Random bytes, wrong versions, wrong dtype/shape, NaN/inf, truncation, oversize."""
+    rng = random.Random(7)
+    good = codec.encode_frame(m.PingRequest(payload=np.arange(64, dtype=np.uint8)))
+    header_len = struct.unpack_from("<I", good, 8)[0]
+    cases: list[bytes] = []
+    wrong_dtype = codec.encode_frame(m.PingRequest()).replace(b'"|u1"', b'"<f4"')
+    templates = [
+        lambda: bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300))),
+        lambda: b"LDFF" + bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 64))),
+        lambda: good[: rng.randint(0, len(good) - 1)],  # truncated
+        lambda: (
+            good[:12]
+            + good[12 : 12 + header_len].replace(b"PingRequest", b"PingRequesT")
+            + good[12 + header_len :]
+        ),
+        lambda: json.dumps({"schema_version": rng.choice([0, 2, 99, -1])}).encode(),
+        lambda: json.dumps({"payload": [1, 2, 3]}).encode(),
+        lambda: json.dumps({"delay_s": rng.choice([-1, 1e9, "soon"])}).encode(),
+        lambda: rng.choice(
+            [b'{"delay_s": NaN}', b'{"delay_s": Infinity}', b'{"delay_s": -Infinity}']
+        ),
+        lambda: json.dumps({"nonsense": rng.random()}).encode(),
+        lambda: wrong_dtype,
+        lambda: good.replace(b'"shape":[64]', b'"shape":[8,8]'),
+        lambda: good.replace(b'"shape":[64]', b'"shape":[65]'),
+        lambda: "😀 ünïcode ≠ json".encode(),
+        lambda: bytes(2_000_000),  # over the 1 MB limit this test's planner is given
+    ]
+    for i in range(count):
+        cases.append(templates[i % len(templates)]())
+    return cases
+
+
+def test_200_malformed_requests_get_typed_bad_request(tmp_path) -> None:
+    local = make_stack(tmp_path, services=("planner",), env={"LENSDFF_MAX_PAYLOAD": "ping=1MB"})
+    local.up(timeout_s=120)
+    try:
+        with local.connect() as client:
+            cases = _malformed_payloads(200)
+            for payload in cases:
+                with pytest.raises(BadRequestError) as raised:
+                    client.request_bytes("planner", "ping", payload, timeout_s=5)
+                assert raised.value.service == "planner" and raised.value.message
+            reply = client.request("planner", "ping", m.PingRequest(payload=np.ones(3, np.uint8)))
+            assert isinstance(reply, m.PingReply) and reply.payload.tolist() == [1, 1, 1]
+            oversize = client_error(client, bytes(2_000_000))
+            assert "exceeds the 1000000-byte limit" in oversize.message
+        assert local.processes["planner"].alive()
+    finally:
+        local.down()
+
+
+def client_error(client: Client, payload: bytes) -> LensdffError:
+    try:
+        client.request_bytes("planner", "ping", payload, timeout_s=5)
+    except LensdffError as error:
+        return error
+    raise AssertionError("expected an error")
+
+
+def test_nan_and_inf_in_arrays_are_bad_requests(client: Client) -> None:
+    """A verb whose request has finite-only arrays: the codec refuses before any handler."""
+    observation = m.Observation(
+        rgb=np.zeros((4, 4, 3), np.uint8),
+        depth_m=np.ones((4, 4), np.float32),
+        K=np.eye(3),
+        T_world_camera=np.eye(4),
+    )
+    frame = codec.encode_frame(m.PerceiveRequest(observation=observation, prompt="mug"))
+    poisoned = frame.replace(
+        np.ones(16, np.float32).tobytes(), np.full(16, np.nan, np.float32).tobytes()
+    )
+    with pytest.raises(BadRequestError, match="NaN or inf"):
+        codec.decode(poisoned, m.PerceiveRequest)
+
+
+def test_full_queue_refuses_at_once_with_busy(tmp_path) -> None:
+    local = make_stack(
+        tmp_path, services=("planner",), env={"LENSDFF_WORKERS": "1", "LENSDFF_QUEUE_SIZE": "0"}
+    )
+    local.up(timeout_s=120)
+    try:
+        with local.connect() as client:
+            slow = threading.Thread(
+                target=lambda: client.request(
+                    "planner", "ping", m.PingRequest(delay_s=3), timeout_s=10
+                )
+            )
+            slow.start()
+            time.sleep(0.5)
+            started = time.monotonic()
+            with pytest.raises(BusyError, match="at capacity"):
+                client.request("planner", "ping", m.PingRequest(), timeout_s=10)
+            assert time.monotonic() - started < 1.0
+            health = client.request("planner", "health")  # answered even while saturated
+            assert isinstance(health, m.Health) and health.queue_depth == 1
+            slow.join()
+    finally:
+        local.down()
+
+
+def test_service_killed_mid_request_gives_typed_error_not_hang(private_stack: LocalStack) -> None:
+    private_stack.up(timeout_s=120)
+    with private_stack.connect() as client:
+        outcome: dict[str, object] = {}
+
+        def call() -> None:
+            started = time.monotonic()
+            try:
+                client.request("planner", "ping", m.PingRequest(delay_s=20), timeout_s=4)
+                outcome["error"] = None
+            except LensdffError as error:
+                outcome["error"] = error
+            outcome["elapsed"] = time.monotonic() - started
+
+        caller = threading.Thread(target=call)
+        caller.start()
+        time.sleep(1.0)
+        private_stack.kill("planner")
+        caller.join(timeout=10)
+        assert not caller.is_alive(), "the client hung"
+        assert isinstance(outcome["error"], (UnavailableError, RequestTimeoutError))
+        assert outcome["elapsed"] <= 4.5
+        # And a caller after the kill is told at once that nobody serves it.
+        with pytest.raises(UnavailableError):
+            client.request("planner", "health", timeout_s=3)
+        private_stack.start("planner")
+        private_stack.wait_healthy(60)
+        assert isinstance(client.request("planner", "health"), m.Health)
+
+
+def test_sigterm_lets_in_flight_requests_finish(private_stack: LocalStack) -> None:
+    private_stack.up(timeout_s=120)
+    with private_stack.connect() as client:
+        result: dict[str, object] = {}
+        caller = threading.Thread(
+            target=lambda: result.update(
+                reply=client.request("planner", "ping", m.PingRequest(delay_s=1.5), timeout_s=10)
+            )
+        )
+        caller.start()
+        time.sleep(0.5)
+        private_stack.kill("planner", signal.SIGTERM)
+        caller.join(timeout=10)
+    # ping's delay wakes on shutdown, so the reply comes early but it does come.
+    assert isinstance(result.get("reply"), m.PingReply)
+    assert "planner stopped" in open(private_stack.processes["planner"].log_path).read()
+
+
+def test_service_waits_for_a_late_router(tmp_path) -> None:
+    """Services may start before the router (containers start in any order)."""
+    local = make_stack(tmp_path, services=("planner",))
+    local.run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        local.start("planner")
+        time.sleep(1.5)
+        assert local.processes["planner"].alive()
+        local.start("router")
+        health = local.wait_healthy(60)
+        assert health["planner"].status == "ok"
+    finally:
+        local.down()
+
+
+def test_stack_cli_up_health_down(tmp_path) -> None:
+    from lensdff.shared.stack import free_port
+
+    port = str(free_port())
+    env = {
+        **os.environ,
+        "LENSDFF_HOME": str(tmp_path),
+        "LENSDFF_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}",
+    }
+    lensdff = [sys.executable, "-m", "lensdff.shared.cli"]
+
+    def run(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [*lensdff, *args], env=env, capture_output=True, text=True, timeout=200
+        )
+
+    up = run("stack", "up", "--port", port)
+    try:
+        assert up.returncode == 0, up.stdout + up.stderr
+        health = run("health")
+        assert health.returncode == 0, health.stdout + health.stderr
+        for service in SERVICES:
+            assert f"{service}  " in health.stdout and "ok" in health.stdout
+        ping = run("ping", "evaluator", "--size", "1MB", "--count", "3")
+        assert ping.returncode == 0 and "rtt_median_ms=" in ping.stdout
+    finally:
+        down = run("stack", "down")
+    assert down.returncode == 0 and "stopped" in down.stdout
+    missing = run("health", "--timeout-s", "1")
+    assert missing.returncode != 0
+
+
+def test_zenoh_query_with_no_reply_finishes(client: Client) -> None:
+    """Wildcard health over all services: each one answers, and the query finishes."""
+    started = time.monotonic()
+    replies = list(
+        client.session.get(
+            f"{client.keys.prefix}/*/health", timeout=5, target=zenoh.QueryTarget.ALL
+        )
+    )
+    assert len([r for r in replies if r.ok]) == len(SERVICES)
+    assert time.monotonic() - started < 4
