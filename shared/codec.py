@@ -95,7 +95,7 @@ def _frame(type_name: str, body: Any, arrays: list[np.ndarray]) -> bytes:
             {"dtype": wire, "shape": list(little.shape), "offset": offset, "nbytes": little.nbytes}
         )
         if little.nbytes:
-            chunks.append(memoryview(little).cast("B"))
+            chunks.append(memoryview(little).cast("B"))  # type: ignore[arg-type]
         pad = _pad(little.nbytes)
         if pad:
             chunks.append(bytes(pad))

@@ -316,13 +316,13 @@ def message_types() -> dict[str, type[Message]]:
     return {cls.__name__: cls for cls in _all_subclasses(Message)}
 
 
-def _all_subclasses(cls: type) -> list[type]:
-    found = []
+def part_types() -> dict[str, type[Part]]:
+    return {cls.__name__: cls for cls in _all_subclasses(Part) if not issubclass(cls, Message)}
+
+
+def _all_subclasses(cls: type[Part]) -> list[type[Any]]:
+    found: list[type[Any]] = []
     for sub in cls.__subclasses__():
         found.append(sub)
         found.extend(_all_subclasses(sub))
     return found
-
-
-def part_types() -> dict[str, type[Part]]:
-    return {cls.__name__: cls for cls in _all_subclasses(Part) if not issubclass(cls, Message)}
