@@ -252,6 +252,9 @@ def configure_logging(level: str, name: str) -> None:
         level=getattr(logging, level, logging.INFO),
         format=f"%(asctime)s {name} %(levelname)s %(name)s: %(message)s",
     )
+    # zenoh-python may forward Rust log events to Python logging; per-message events on
+    # the hot path would cost more than they tell.
+    logging.getLogger("zenoh").setLevel(max(logging.WARNING, logging.getLogger().level))
 
 
 def run_service(
