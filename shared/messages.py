@@ -291,10 +291,31 @@ class GraspReply(Message):
     timings_s: dict[str, float] = Field(default_factory=dict)
 
 
+class SceneRequest(Message):
+    """A table scene: `objects` by name (library categories or aliases), or random ones."""
+
+    seed: int = Field(ge=0, le=2**31 - 1)
+    objects: list[Annotated[str, Field(min_length=1, max_length=128)]] | None = Field(
+        default=None, max_length=3
+    )
+    n_objects: int = Field(default=3, ge=1, le=3)
+
+
+class SceneReply(Message):
+    scene: Scene
+
+
 class ObserveRequest(Message):
+    """Render RGB-D views of a scene: 4 demo views around `target`, or the ordered test
+    views (single view with fallback) toward `target` (or the middle of the table)."""
+
     scene: Scene
     view_set: Literal["demo", "test"] = "test"
-    target: str | None = None  # object name the views centre on (demo views)
+    target: str | None = None
+    width: int = Field(default=640, ge=16, le=1920)
+    height: int = Field(default=480, ge=16, le=1080)
+    depth_noise: bool = False
+    noise_seed: int = Field(default=0, ge=0)
 
 
 class ObserveReply(Message):

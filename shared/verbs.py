@@ -10,7 +10,19 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from lensdff.shared.keys import SERVICES
-from lensdff.shared.messages import Health, HealthRequest, Message, PingReply, PingRequest
+from lensdff.shared.messages import (
+    EvaluateReply,
+    EvaluateRequest,
+    Health,
+    HealthRequest,
+    Message,
+    ObserveReply,
+    ObserveRequest,
+    PingReply,
+    PingRequest,
+    SceneReply,
+    SceneRequest,
+)
 
 
 @dataclass(frozen=True)
@@ -47,6 +59,29 @@ COMMON_VERBS: tuple[VerbContract, ...] = (
 
 # Service-specific verbs are added here as the services gain them.
 SERVICE_VERBS: dict[str, tuple[VerbContract, ...]] = {service: () for service in SERVICES}
+SERVICE_VERBS["evaluator"] = (
+    VerbContract(
+        "scene",
+        SceneRequest,
+        SceneReply,
+        "a table with 1-3 named (or random) objects settled in stable poses, for a seed",
+        max_payload_bytes=64 * KiB,
+    ),
+    VerbContract(
+        "observe",
+        ObserveRequest,
+        ObserveReply,
+        "rendered RGB-D views of a scene: demo views around a target, or the test views",
+        max_payload_bytes=1 * MiB,
+    ),
+    VerbContract(
+        "evaluate",
+        EvaluateRequest,
+        EvaluateReply,
+        "PyBullet grasp trials: time held, the >0/1/2/3 s buckets, contacts, penetration",
+        max_payload_bytes=16 * MiB,
+    ),
+)
 
 
 def contracts(service: str) -> dict[str, VerbContract]:

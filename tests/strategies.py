@@ -206,11 +206,22 @@ MESSAGES: dict[type[m.Message], st.SearchStrategy[Any]] = {
         grasps=st.lists(grasps(), max_size=3),
         timings_s=st.dictionaries(names, st.floats(0, 100), max_size=3),
     ),
+    m.SceneRequest: st.builds(
+        m.SceneRequest,
+        seed=st.integers(0, 2**31 - 1),
+        objects=st.none() | st.lists(names, min_size=1, max_size=3),
+        n_objects=st.integers(1, 3),
+    ),
+    m.SceneReply: st.builds(m.SceneReply, scene=scenes),
     m.ObserveRequest: st.builds(
         m.ObserveRequest,
         scene=scenes,
         view_set=st.sampled_from(["demo", "test"]),
         target=st.none() | names,
+        width=st.integers(16, 1920),
+        height=st.integers(16, 1080),
+        depth_noise=st.booleans(),
+        noise_seed=st.integers(0, 2**31),
     ),
     m.ObserveReply: st.builds(
         m.ObserveReply, observations=st.lists(observations(max_side=4), max_size=3)
