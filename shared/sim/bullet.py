@@ -18,12 +18,11 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import pybullet
 import trimesh
-from scipy.spatial.transform import Rotation
-
 from lensdff.shared.sim.config import (
     PHYSICS,
     TABLE,
@@ -32,6 +31,7 @@ from lensdff.shared.sim.config import (
     USER_DATA_PART,
 )
 from lensdff.shared.sim.objects.model import ObjectModel
+from scipy.spatial.transform import Rotation
 
 log = logging.getLogger(__name__)
 
@@ -104,8 +104,14 @@ def _part_visual_mesh(pieces: tuple[trimesh.Trimesh, ...]) -> trimesh.Trimesh:
             if j != i:
                 inside = _inside_or_on(probes.reshape(-1, 3), other).reshape(len(triangles), 4)
                 hidden |= inside.all(axis=1)
-        kept.append(trimesh.Trimesh(triangles[~hidden].reshape(-1, 3), np.arange(3 * int((~hidden).sum())).reshape(-1, 3), process=False))
-    merged = trimesh.util.concatenate(kept)
+        kept.append(
+            trimesh.Trimesh(
+                triangles[~hidden].reshape(-1, 3),
+                np.arange(3 * int((~hidden).sum())).reshape(-1, 3),
+                process=False,
+            )
+        )
+    merged = cast(trimesh.Trimesh, trimesh.util.concatenate(kept))
     merged.merge_vertices()
     return trimesh.graph.smooth_shade(merged, angle=SMOOTH_SHADE_ANGLE_RAD)
 
@@ -141,7 +147,11 @@ def load_object(
     pieces = model.pieces()
     masses = model.piece_masses_kg(total_mass)
 
-    collision_ids, visual_ids, link_frames, inertial, inertia_diagonals = [], [], [], [], []
+    collision_ids: list[int] = []
+    visual_ids: list[int] = []
+    link_frames: list[np.ndarray] = []  # link origins in the object frame
+    inertial: list[tuple[np.ndarray, list[float]]] = []  # inertial frame in the link frame
+    inertia_diagonals: list[np.ndarray] = []
     first_link_of_part: dict[int, int] = {}  # part index -> position in `pieces`
     for (part_index, piece), piece_mass in zip(pieces, masses, strict=True):
         center = np.asarray(piece.center_mass, dtype=np.float64)
@@ -170,7 +180,10 @@ def load_object(
         inertial.append((center - origin, Rotation.from_matrix(axes).as_quat().tolist()))
         inertia_diagonals.append(diagonal)
 
-    if min(collision_ids) < 0 or min(visual_ids[i] for i in sorted(set(first_link_of_part.values()))) < 0:
+    if (
+        min(collision_ids) < 0
+        or min(visual_ids[i] for i in sorted(set(first_link_of_part.values()))) < 0
+    ):
         raise RuntimeError(f"PyBullet refused a shape of {object_name!r} (client {client_id})")
 
     base_position, base_orientation = pose_tuple(np.asarray(T_world_object, dtype=np.float64))
@@ -211,7 +224,11 @@ def load_object(
             physicsClientId=client_id,
         )
         pybullet.addUserData(
-            body_id, USER_DATA_PART, link_parts[link_index + 1], link_index, physicsClientId=client_id
+            body_id,
+            USER_DATA_PART,
+            link_parts[link_index + 1],
+            link_index,
+            physicsClientId=client_id,
         )
     pybullet.addUserData(body_id, USER_DATA_OBJECT_NAME, object_name, physicsClientId=client_id)
     pybullet.addUserData(body_id, USER_DATA_CATEGORY, model.category, physicsClientId=client_id)
@@ -219,7 +236,9 @@ def load_object(
     T_object_inertial = np.eye(4)
     T_object_inertial[:3, :3] = Rotation.from_quat(inertial[0][1]).as_matrix()
     T_object_inertial[:3, 3] = inertial[0][0]
-    log.debug("loaded %s as body %d (%d links) in client %d", object_name, body_id, len(pieces), client_id)
+    log.debug(
+        "loaded %s as body %d (%d links) in client %d", object_name, body_id, len(pieces), client_id
+    )
     return LoadedObject(
         name=object_name,
         body_id=body_id,
@@ -246,7 +265,9 @@ def set_object_pose(loaded: LoadedObject, T_world_object: np.ndarray) -> None:
     pybullet.resetBasePositionAndOrientation(
         loaded.body_id, position, orientation, physicsClientId=loaded.client_id
     )
-    pybullet.resetBaseVelocity(loaded.body_id, [0, 0, 0], [0, 0, 0], physicsClientId=loaded.client_id)
+    pybullet.resetBaseVelocity(
+        loaded.body_id, [0, 0, 0], [0, 0, 0], physicsClientId=loaded.client_id
+    )
 
 
 def load_table(client_id: int, top_z_m: float = TABLE.top_z_m) -> int:

@@ -24,7 +24,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import pybullet
-
 from lensdff.shared.messages import Observation, Scene
 from lensdff.shared.sim.bullet import object_name_of_body, part_name_of_link
 from lensdff.shared.sim.config import CAMERA, DEPTH_NOISE, LIGHTING, TABLE, VIEWS
@@ -140,7 +139,7 @@ def T_world_camera_from_view_matrix(view: Sequence[float]) -> np.ndarray:
 
 
 def depth_buffer_to_depth_m(depth_buffer: np.ndarray, near_m: float, far_m: float) -> np.ndarray:
-    """Metric depth along the optical axis, `(H, W)` float32, 0 where the buffer is at the far plane.
+    """Metric depth along the optical axis, `(H, W)` float32; 0 where the buffer hit the far plane.
 
     TinyRenderer stores OpenGL window depth d in [0, 1]; z = f n / (f - (f - n) d).
     """
@@ -195,9 +194,10 @@ class DepthNoise:
 
     def axial_sigma_m(self, depth_m: np.ndarray) -> np.ndarray:
         """Standard deviation of the axial noise at each depth (same shape), metres."""
-        return self.axial_base_m + self.axial_quadratic_per_m * (
-            depth_m - self.axial_reference_z_m
-        ) ** 2
+        return (
+            self.axial_base_m
+            + self.axial_quadratic_per_m * (depth_m - self.axial_reference_z_m) ** 2
+        )
 
     def apply(self, depth_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """A noisy copy of the ideal `depth_m: (H, W)`; float32, 0 where no return."""
@@ -345,7 +345,9 @@ def _bounding_sphere(
     scene: Scene, target_name: str | None, library: ObjectLibrary
 ) -> tuple[np.ndarray, float]:
     """World centre `(3,)` and radius of the target's bounding sphere (or of all objects)."""
-    items = [scene_object(scene, target_name, library)] if target_name is not None else scene.objects
+    items = (
+        [scene_object(scene, target_name, library)] if target_name is not None else scene.objects
+    )
     if not items:
         raise SceneError(f"scene {scene.scene_id} has no objects to look at")
     centers, radii = [], []
@@ -397,7 +399,9 @@ def demo_views(
     center, radius = _bounding_sphere(scene, target_name, library or default_library())
     distance = _fit_distance_m(radius, camera, VIEWS.demo_min_distance_m)
     return [
-        orbit_view(center, distance, VIEWS.demo_first_azimuth_deg + k * 360.0 / n, VIEWS.demo_elevation_deg)
+        orbit_view(
+            center, distance, VIEWS.demo_first_azimuth_deg + k * 360.0 / n, VIEWS.demo_elevation_deg
+        )
         for k in range(n)
     ]
 
@@ -447,4 +451,3 @@ def observe(
             )
             for k, T in enumerate(poses)
         ]
-

@@ -2,7 +2,7 @@
 
     python -m lensdff.shared.sim.render_catalogue docs/img/objects
     python -m lensdff.shared.sim.render_catalogue docs/img/objects --catalogue my_objects/
-    python -m lensdff.shared.sim.render_catalogue --table      # the markdown category table
+    python -m lensdff.shared.sim.render_catalogue --table      # the markdown tables
 
 Each tile is one instance (seed 0 unless --seed) standing alone on the table, seen from
 the robot's side, exactly as the camera module renders it.
@@ -17,13 +17,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, ImageDraw, ImageFont
-
 from lensdff.shared.messages import Scene, SceneObject
 from lensdff.shared.sim.camera import CameraIntrinsics, orbit_view, render_observation
 from lensdff.shared.sim.config import TABLE
 from lensdff.shared.sim.objects.library import ObjectLibrary
 from lensdff.shared.sim.scene import build_world, direct_client
+from PIL import Image, ImageDraw, ImageFont
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +59,12 @@ def render_tile(library: ObjectLibrary, name: str, seed: int, client_id: int) ->
     # A square tile with a moderate field of view (35 deg), so small and long objects both fit.
     focal_px = 1.6 * TILE_PX
     camera = CameraIntrinsics(
-        width=TILE_PX, height=TILE_PX, fx=focal_px, fy=focal_px, cx=TILE_PX / 2 - 0.5, cy=TILE_PX / 2 - 0.5
+        width=TILE_PX,
+        height=TILE_PX,
+        fx=focal_px,
+        fy=focal_px,
+        cx=TILE_PX / 2 - 0.5,
+        cy=TILE_PX / 2 - 0.5,
     )
     build_world(_single_object_scene(library, name, seed), client_id, library=library)
     center = model.bounds_m.mean(axis=0)
@@ -89,7 +93,8 @@ def contact_sheet(library: ObjectLibrary, names: Sequence[str], seed: int = 0) -
 def category_table(library: ObjectLibrary) -> str:
     """The markdown table of docs/objects.md: one row per category, ranges over 16 seeds."""
     lines = [
-        "| name | aliases | parts | size L x W x H (mm) | mass (kg) | friction | caption (seed 0) |",
+        "| name | aliases | parts | size L x W x H (mm) | mass (kg) | friction "
+        "| caption (seed 0) |",
         "|---|---|---|---|---|---|---|",
     ]
     for category in library:
@@ -115,19 +120,31 @@ def category_table(library: ObjectLibrary) -> str:
     return "\n".join(lines)
 
 
+def description_table(library: ObjectLibrary) -> str:
+    """The second docs table: what each category is, and the colours a seed draws from."""
+    lines = ["| name | what it is | colours |", "|---|---|---|"]
+    for category in library:
+        lines.append(
+            f"| {category.name} | {category.description} | {', '.join(category.colours)} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("out_dir", nargs="?", type=Path, help="where catalogue.png goes")
-    parser.add_argument("--catalogue", action="append", default=[], help="a user catalogue to include")
+    parser.add_argument(
+        "--catalogue", action="append", default=[], help="a user catalogue to include"
+    )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--table", action="store_true", help="print the markdown category table")
+    parser.add_argument("--table", action="store_true", help="print the markdown tables")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     library = ObjectLibrary.builtin()
     for catalogue in args.catalogue:
         library.load_catalogue(catalogue)
     if args.table:
-        print(category_table(library))
+        print(category_table(library), description_table(library), sep="\n\n")
     if args.out_dir is not None:
         args.out_dir.mkdir(parents=True, exist_ok=True)
         path = args.out_dir / "catalogue.png"

@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pybullet
-
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.messages import Scene, SceneObject
 from lensdff.shared.sim.bullet import (
@@ -165,9 +164,7 @@ def _separated(a_xy: np.ndarray, b_xy: np.ndarray, gap_m: float) -> bool:
     return False
 
 
-def _layout(
-    models: Sequence[ObjectModel], rng: np.random.Generator
-) -> list[np.ndarray] | None:
+def _layout(models: Sequence[ObjectModel], rng: np.random.Generator) -> list[np.ndarray] | None:
     """Non-overlapping upright poses `T_world_object: (4, 4)` in the placement region."""
     half = np.array([PLACEMENT.region_half_x_m, PLACEMENT.region_half_y_m])
     placed: list[np.ndarray] = []

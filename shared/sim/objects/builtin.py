@@ -13,10 +13,9 @@ from collections.abc import Mapping
 
 import numpy as np
 import trimesh
-from scipy.interpolate import PchipInterpolator
-
 from lensdff.shared.sim.objects import shapes
 from lensdff.shared.sim.objects.model import ObjectCategory, PartSpec
+from scipy.interpolate import PchipInterpolator
 
 STEEL = 7.0  # density relative to the wood/plastic part of the same tool
 
@@ -103,7 +102,9 @@ def build_pitcher(d: Mapping[str, float]) -> list[PartSpec]:
 def build_bowl(d: Mapping[str, float]) -> list[PartSpec]:
     r, h = d["radius"], d["height"]
     rb = 0.45 * r
-    profile = np.array([[rb, 0.0], [rb + 0.5 * (r - rb), 0.3 * h], [rb + 0.85 * (r - rb), 0.68 * h], [r, h]])
+    profile = np.array(
+        [[rb, 0.0], [rb + 0.5 * (r - rb), 0.3 * h], [rb + 0.85 * (r - rb), 0.68 * h], [r, h]]
+    )
     lower = shapes.revolved_shell(profile[:3], 0.004, staves=12)
     rim = shapes.revolved_shell(profile[2:], 0.004, staves=12)
     bottom = shapes.cylinder(rb, 0.005, center_m=(0, 0, 0.0025))
@@ -115,7 +116,13 @@ def build_frying_pan(d: Mapping[str, float]) -> list[PartSpec]:
     wall = shapes.revolved_shell(np.array([[rb, 0.0], [rb + 0.015, wall_h]]), 0.004, staves=16)
     bottom = shapes.cylinder(rb, 0.005, center_m=(0, 0, 0.0025))
     start = rb + 0.008
-    path = np.array([[start, 0, 0.03], [start + 0.5 * d["handle_length"], 0, 0.042], [start + d["handle_length"], 0, 0.052]])
+    path = np.array(
+        [
+            [start, 0, 0.03],
+            [start + 0.5 * d["handle_length"], 0, 0.042],
+            [start + d["handle_length"], 0, 0.052],
+        ]
+    )
     handle = shapes.swept_tube(path, 0.011, sections=10, squash=0.65, normal_hint=(0, 0, 1))
     return [
         PartSpec("pan", wall + [bottom], relative_density=3.0),
@@ -125,14 +132,20 @@ def build_frying_pan(d: Mapping[str, float]) -> list[PartSpec]:
 
 # ---- cans, bottles and boxes ---------------------------------------------------------
 def build_soup_can(d: Mapping[str, float]) -> list[PartSpec]:
-    return [PartSpec("body", [shapes.cylinder(d["radius"], d["height"], center_m=(0, 0, d["height"] / 2))])]
+    return [
+        PartSpec(
+            "body", [shapes.cylinder(d["radius"], d["height"], center_m=(0, 0, d["height"] / 2))]
+        )
+    ]
 
 
 def build_potted_meat_can(d: Mapping[str, float]) -> list[PartSpec]:
     sx, sy, h = d["length"], d["width"], d["height"]
     lid_h = 0.005
     body = shapes.rounded_box((sx, sy, h - lid_h), 0.012, center_m=(0, 0, (h - lid_h) / 2))
-    lid = shapes.rounded_box((sx - 0.002, sy - 0.002, lid_h + 0.001), 0.011, center_m=(0, 0, h - lid_h / 2 - 0.0005))
+    lid = shapes.rounded_box(
+        (sx - 0.002, sy - 0.002, lid_h + 0.001), 0.011, center_m=(0, 0, h - lid_h / 2 - 0.0005)
+    )
     return [PartSpec("body", [body]), PartSpec("lid", [lid], colour="silver")]
 
 
@@ -151,7 +164,9 @@ def build_mustard_bottle(d: Mapping[str, float]) -> list[PartSpec]:
     )
     body = shapes.revolved_solid(profile, sections=24, scale_xy=(1.0, squash))
     cap = shapes.cylinder(0.34 * r, 0.09 * h, center_m=(0, 0, body_h + 0.04 * h))
-    nozzle = shapes.cone_tip(0.12 * r, 0.06 * h, (0, 0, body_h + 0.085 * h), (0, 0, 1), tip_radius_m=0.003)
+    nozzle = shapes.cone_tip(
+        0.12 * r, 0.06 * h, (0, 0, body_h + 0.085 * h), (0, 0, 1), tip_radius_m=0.003
+    )
     return [PartSpec("body", body), PartSpec("cap", [cap, nozzle], colour="red")]
 
 
@@ -175,7 +190,12 @@ def build_water_bottle(d: Mapping[str, float]) -> list[PartSpec]:
 
 def _box_builder(name: str):
     def build(d: Mapping[str, float]) -> list[PartSpec]:
-        return [PartSpec("body", [shapes.box((d["length"], d["width"], d["height"]), (0, 0, d["height"] / 2))])]
+        return [
+            PartSpec(
+                "body",
+                [shapes.box((d["length"], d["width"], d["height"]), (0, 0, d["height"] / 2))],
+            )
+        ]
 
     build.__name__ = f"build_{name.replace(' ', '_')}"
     return build
@@ -187,11 +207,15 @@ def build_hammer(d: Mapping[str, float]) -> list[PartSpec]:
     r, squash = 0.014, 0.75
     axis_z = r * squash
     path = np.array([[0.0, 0, axis_z], [0.5 * length, 0, axis_z], [length, 0, axis_z]])
-    handle = shapes.swept_tube(path, np.array([0.0125, 0.014, 0.0145]), sections=12, squash=squash, normal_hint=(0, 0, 1))
+    handle = shapes.swept_tube(
+        path, np.array([0.0125, 0.014, 0.0145]), sections=12, squash=squash, normal_hint=(0, 0, 1)
+    )
     head_h = 0.026
     x_head = length + 0.008
     block = shapes.box((0.026, 0.5 * head_w, head_h), (x_head, 0.0, head_h / 2))
-    face = shapes.cylinder(0.0135, 0.25 * head_w, center_m=(x_head, 0.35 * head_w, 0.0135), axis=(0, 1, 0))
+    face = shapes.cylinder(
+        0.0135, 0.25 * head_w, center_m=(x_head, 0.35 * head_w, 0.0135), axis=(0, 1, 0)
+    )
     claw = shapes.hull(
         np.array(
             [
@@ -215,11 +239,22 @@ def build_hammer(d: Mapping[str, float]) -> list[PartSpec]:
 def build_spatula(d: Mapping[str, float]) -> list[PartSpec]:
     blade_l, blade_w, handle_l = d["blade_length"], d["blade_width"], d["handle_length"]
     blade = shapes.box((blade_l, blade_w, 0.003), (blade_l / 2, 0, 0.0015))
-    neck = shapes.swept_bar(np.array([[0.01, 0, 0.0015], [-0.035, 0, 0.011]]), 0.022, 0.004, width_axis=(0, 1, 0))
+    neck = shapes.swept_bar(
+        np.array([[0.01, 0, 0.0015], [-0.035, 0, 0.011]]), 0.022, 0.004, width_axis=(0, 1, 0)
+    )
     r, squash = 0.011, 0.6
-    path = np.array([[-0.03, 0, 0.014], [-0.03 - 0.5 * handle_l, 0, 0.5 * (0.014 + r * squash)], [-0.03 - handle_l, 0, r * squash]])
+    path = np.array(
+        [
+            [-0.03, 0, 0.014],
+            [-0.03 - 0.5 * handle_l, 0, 0.5 * (0.014 + r * squash)],
+            [-0.03 - handle_l, 0, r * squash],
+        ]
+    )
     handle = shapes.swept_tube(path, r, sections=12, squash=squash, normal_hint=(0, 0, 1))
-    return [PartSpec("blade", [blade] + neck, colour="silver", relative_density=2.0), PartSpec("handle", handle)]
+    return [
+        PartSpec("blade", [blade] + neck, colour="silver", relative_density=2.0),
+        PartSpec("handle", handle),
+    ]
 
 
 def build_screwdriver(d: Mapping[str, float]) -> list[PartSpec]:
@@ -227,13 +262,19 @@ def build_screwdriver(d: Mapping[str, float]) -> list[PartSpec]:
     sections = 8
     # The octagon is turned so that a face, not a corner, lies on the table.
     axis_z = r * np.cos(np.pi / sections)
-    path = np.array([[0.0, 0, axis_z], [0.15 * hl, 0, axis_z], [0.7 * hl, 0, axis_z], [hl, 0, axis_z]])
+    path = np.array(
+        [[0.0, 0, axis_z], [0.15 * hl, 0, axis_z], [0.7 * hl, 0, axis_z], [hl, 0, axis_z]]
+    )
     radii = np.array([0.85 * r, r, r, 0.8 * r])
     handle = shapes.swept_tube(
         path, radii, sections=sections, normal_hint=(0, 0, 1), phase_rad=np.pi / sections
     )
-    shaft = shapes.cylinder(0.003, sl, center_m=(hl + sl / 2 - 0.005, 0, axis_z), axis=(1, 0, 0), sections=12)
-    tip = shapes.cone_tip(0.003, 0.008, (hl + sl - 0.005, 0, axis_z), (1, 0, 0), tip_radius_m=0.0008)
+    shaft = shapes.cylinder(
+        0.003, sl, center_m=(hl + sl / 2 - 0.005, 0, axis_z), axis=(1, 0, 0), sections=12
+    )
+    tip = shapes.cone_tip(
+        0.003, 0.008, (hl + sl - 0.005, 0, axis_z), (1, 0, 0), tip_radius_m=0.0008
+    )
     return [
         PartSpec("handle", handle),
         PartSpec("shaft", [shaft, tip], colour="silver", relative_density=STEEL),
@@ -242,17 +283,28 @@ def build_screwdriver(d: Mapping[str, float]) -> list[PartSpec]:
 
 def build_drill(d: Mapping[str, float]) -> list[PartSpec]:
     s = d["scale"]
-    battery = shapes.rounded_box((0.078 * s, 0.066 * s, 0.045 * s), 0.01 * s, center_m=(0, 0, 0.0225 * s))
+    battery = shapes.rounded_box(
+        (0.078 * s, 0.066 * s, 0.045 * s), 0.01 * s, center_m=(0, 0, 0.0225 * s)
+    )
     grip = shapes.hull(
         np.array(
-            [[x, y, z] for x in (-0.016 * s, 0.022 * s) for y in (-0.017 * s, 0.017 * s) for z in (0.04 * s,)]
+            [
+                [x, y, z]
+                for x in (-0.016 * s, 0.022 * s)
+                for y in (-0.017 * s, 0.017 * s)
+                for z in (0.04 * s,)
+            ]
             + [[x, y, 0.165 * s] for x in (-0.03 * s, 0.008 * s) for y in (-0.019 * s, 0.019 * s)]
         )
     )
     body_z = 0.185 * s
-    motor = shapes.cylinder(0.032 * s, 0.16 * s, center_m=(0.035 * s, 0, body_z), axis=(1, 0, 0), sections=20)
+    motor = shapes.cylinder(
+        0.032 * s, 0.16 * s, center_m=(0.035 * s, 0, body_z), axis=(1, 0, 0), sections=20
+    )
     rear = shapes.ellipsoid((0.02 * s, 0.03 * s, 0.03 * s), (-0.045 * s, 0, body_z))
-    chuck = shapes.cylinder(0.017 * s, 0.045 * s, center_m=(0.135 * s, 0, body_z), axis=(1, 0, 0), sections=16)
+    chuck = shapes.cylinder(
+        0.017 * s, 0.045 * s, center_m=(0.135 * s, 0, body_z), axis=(1, 0, 0), sections=16
+    )
     return [
         PartSpec("body", [motor, rear]),
         PartSpec("handle", [grip], colour="black"),
@@ -286,7 +338,13 @@ def build_dustpan(d: Mapping[str, float]) -> list[PartSpec]:
             )
         )
     start = -depth / 2 + 0.003
-    path = np.array([[start, 0, 0.75 * wall_h], [start - 0.5 * d["handle_length"], 0, 0.75 * wall_h + 0.006], [start - d["handle_length"], 0, 0.75 * wall_h + 0.012]])
+    path = np.array(
+        [
+            [start, 0, 0.75 * wall_h],
+            [start - 0.5 * d["handle_length"], 0, 0.75 * wall_h + 0.006],
+            [start - d["handle_length"], 0, 0.75 * wall_h + 0.012],
+        ]
+    )
     handle = shapes.swept_tube(path, 0.012, sections=10, squash=0.75, normal_hint=(0, 0, 1))
     return [PartSpec("blade", [bottom, back] + sides), PartSpec("handle", handle)]
 
@@ -298,31 +356,57 @@ def build_banana(d: Mapping[str, float]) -> list[PartSpec]:
     phi = np.linspace(-half_angle, half_angle, 11)
     t = np.linspace(0.0, 1.0, len(phi))
     radii = np.maximum(r_max * np.sin(np.pi * np.clip(t, 0.04, 0.96)) ** 0.6, 0.004)
-    path = np.stack([bend_r * np.sin(phi), np.zeros_like(phi), bend_r * (1 - np.cos(phi)) + r_max], axis=1)
-    segments = shapes.swept_tube(path, radii, sections=7, normal_hint=(0, 1, 0), floor_z_m=0.35 * r_max)
+    path = np.stack(
+        [bend_r * np.sin(phi), np.zeros_like(phi), bend_r * (1 - np.cos(phi)) + r_max], axis=1
+    )
+    segments = shapes.swept_tube(
+        path, radii, sections=7, normal_hint=(0, 1, 0), floor_z_m=0.35 * r_max
+    )
     stem_start = path[-1]
     direction = path[-1] - path[-2]
     direction /= np.linalg.norm(direction)
-    stem = shapes.cylinder(0.0045, 0.025, center_m=tuple(stem_start + 0.011 * direction), axis=tuple(direction), sections=8)
+    stem = shapes.cylinder(
+        0.0045,
+        0.025,
+        center_m=tuple(stem_start + 0.011 * direction),
+        axis=tuple(direction),
+        sections=8,
+    )
     return [PartSpec("body", segments), PartSpec("stem", [stem], colour="brown")]
 
 
 def build_strawberry(d: Mapping[str, float]) -> list[PartSpec]:
     length, r = d["length"], d["radius"]
     profile = _smooth_profile(
-        np.array([[0.12 * r, 0.0], [0.6 * r, 0.25 * length], [0.92 * r, 0.55 * length], [r, 0.8 * length], [0.75 * r, length]]),
+        np.array(
+            [
+                [0.12 * r, 0.0],
+                [0.6 * r, 0.25 * length],
+                [0.92 * r, 0.55 * length],
+                [r, 0.8 * length],
+                [0.75 * r, length],
+            ]
+        ),
         8,
     )
     lying = shapes.pose((0, 0, 0.9 * r), (0.0, 0.5 * np.pi, 0.0))  # tip at -x, calyx at +x
-    body = _floored(_rotated(shapes.revolved_solid(profile, sections=16, scale_xy=(0.92, 1.0)), lying), 0.2 * r)
-    calyx = shapes.transformed(shapes.cylinder(0.62 * r, 0.003, center_m=(0, 0, length + 0.0015), sections=10), lying)
-    stem = shapes.transformed(shapes.cylinder(0.0015, 0.01, center_m=(0, 0, length + 0.007), sections=6), lying)
+    body = _floored(
+        _rotated(shapes.revolved_solid(profile, sections=16, scale_xy=(0.92, 1.0)), lying), 0.2 * r
+    )
+    calyx = shapes.transformed(
+        shapes.cylinder(0.62 * r, 0.003, center_m=(0, 0, length + 0.0015), sections=10), lying
+    )
+    stem = shapes.transformed(
+        shapes.cylinder(0.0015, 0.01, center_m=(0, 0, length + 0.007), sections=6), lying
+    )
     return [PartSpec("body", body), PartSpec("leaves", [calyx, stem], colour="green")]
 
 
 def build_plum(d: Mapping[str, float]) -> list[PartSpec]:
     r = d["radius"]
-    body = shapes.ellipsoid((r, 0.95 * r, 0.92 * r), (0, 0, 0.92 * r), subdivisions=2, floor_z_m=0.12 * r)
+    body = shapes.ellipsoid(
+        (r, 0.95 * r, 0.92 * r), (0, 0, 0.92 * r), subdivisions=2, floor_z_m=0.12 * r
+    )
     stem = shapes.cylinder(0.0012, 0.01, center_m=(0, 0, 1.84 * r + 0.003), sections=6)
     return [PartSpec("body", [body]), PartSpec("stem", [stem], colour="brown")]
 
@@ -330,7 +414,16 @@ def build_plum(d: Mapping[str, float]) -> list[PartSpec]:
 def build_apple(d: Mapping[str, float]) -> list[PartSpec]:
     r, h = d["radius"], d["height"]
     profile = _smooth_profile(
-        np.array([[0.45 * r, 0.0], [0.85 * r, 0.12 * h], [r, 0.42 * h], [0.93 * r, 0.72 * h], [0.6 * r, 0.94 * h], [0.2 * r, h]]),
+        np.array(
+            [
+                [0.45 * r, 0.0],
+                [0.85 * r, 0.12 * h],
+                [r, 0.42 * h],
+                [0.93 * r, 0.72 * h],
+                [0.6 * r, 0.94 * h],
+                [0.2 * r, h],
+            ]
+        ),
         10,
     )
     body = shapes.revolved_solid(profile, sections=20)
@@ -343,14 +436,19 @@ def build_teddy_bear(d: Mapping[str, float]) -> list[PartSpec]:
     s = d["scale"]
 
     def blob(radii, center, floor=None):
-        return shapes.ellipsoid(tuple(s * np.asarray(radii)), tuple(s * np.asarray(center)), 2, floor)
+        return shapes.ellipsoid(
+            tuple(s * np.asarray(radii)), tuple(s * np.asarray(center)), 2, floor
+        )
 
     body = blob((0.042, 0.045, 0.055), (0.0, 0.0, 0.055), floor=0.012 * s)
     head = blob((0.038, 0.04, 0.036), (0.004, 0.0, 0.135))
     snout = blob((0.018, 0.018, 0.014), (0.038, 0.0, 0.126))
     ears = [blob((0.008, 0.014, 0.014), (0.0, side * 0.03, 0.166)) for side in (-1, 1)]
     arms = [blob((0.016, 0.016, 0.036), (0.012, side * 0.05, 0.075)) for side in (-1, 1)]
-    legs = [blob((0.036, 0.018, 0.018), (0.035, side * 0.027, 0.018), floor=0.012 * s) for side in (-1, 1)]
+    legs = [
+        blob((0.036, 0.018, 0.018), (0.035, side * 0.027, 0.018), floor=0.012 * s)
+        for side in (-1, 1)
+    ]
     return [
         PartSpec("body", [body]),
         PartSpec("head", [head, snout]),
@@ -365,10 +463,16 @@ def build_headphones(d: Mapping[str, float]) -> list[PartSpec]:
     cup_z = cup_r
     center_z = cup_z + 0.012
     angles = np.linspace(np.radians(-8.0), np.radians(188.0), 13)
-    path = np.stack([np.zeros_like(angles), band_r * np.cos(angles), center_z + band_r * np.sin(angles)], axis=1)
+    path = np.stack(
+        [np.zeros_like(angles), band_r * np.cos(angles), center_z + band_r * np.sin(angles)], axis=1
+    )
     band = shapes.swept_bar(path, 0.03, 0.008, width_axis=(1, 0, 0))
     cups = [
-        shapes.ellipsoid((0.85 * cup_r, 0.016, cup_r), (0.0, side * (band_r - 0.004), cup_z), floor_z_m=0.15 * cup_r)
+        shapes.ellipsoid(
+            (0.85 * cup_r, 0.016, cup_r),
+            (0.0, side * (band_r - 0.004), cup_z),
+            floor_z_m=0.15 * cup_r,
+        )
         for side in (-1, 1)
     ]
     return [PartSpec("headband", band), PartSpec("ear cups", cups, relative_density=1.5)]
@@ -379,11 +483,26 @@ BUILTIN_CATEGORIES: tuple[ObjectCategory, ...] = (
         name="mug",
         aliases=("cup", "coffee mug", "coffee cup", "tea cup", "teacup"),
         description="ceramic mug with a C-shaped handle",
-        colours=("white", "red", "blue", "green", "yellow", "black", "light blue", "orange", "pink"),
+        colours=(
+            "white",
+            "red",
+            "blue",
+            "green",
+            "yellow",
+            "black",
+            "light blue",
+            "orange",
+            "pink",
+        ),
         nominal_mass_kg=0.30,
         friction=0.6,
         build=build_mug,
-        dimensions_m={"radius": (0.036, 0.044), "height": (0.085, 0.105), "wall": (0.004, 0.006), "handle_reach": (0.032, 0.04)},
+        dimensions_m={
+            "radius": (0.036, 0.044),
+            "height": (0.085, 0.105),
+            "wall": (0.004, 0.006),
+            "handle_reach": (0.032, 0.04),
+        },
     ),
     ObjectCategory(
         name="soup can",
@@ -413,7 +532,11 @@ BUILTIN_CATEGORIES: tuple[ObjectCategory, ...] = (
         nominal_mass_kg=0.60,
         friction=0.5,
         build=build_mustard_bottle,
-        dimensions_m={"radius": (0.04, 0.045), "height": (0.165, 0.19), "depth_ratio": (0.55, 0.65)},
+        dimensions_m={
+            "radius": (0.04, 0.045),
+            "height": (0.165, 0.19),
+            "depth_ratio": (0.55, 0.65),
+        },
     ),
     ObjectCategory(
         name="water bottle",
@@ -513,7 +636,11 @@ BUILTIN_CATEGORIES: tuple[ObjectCategory, ...] = (
         nominal_mass_kg=0.08,
         friction=0.5,
         build=build_spatula,
-        dimensions_m={"blade_length": (0.085, 0.105), "blade_width": (0.065, 0.08), "handle_length": (0.15, 0.19)},
+        dimensions_m={
+            "blade_length": (0.085, 0.105),
+            "blade_width": (0.065, 0.08),
+            "handle_length": (0.15, 0.19),
+        },
     ),
     ObjectCategory(
         name="screwdriver",
@@ -523,7 +650,11 @@ BUILTIN_CATEGORIES: tuple[ObjectCategory, ...] = (
         nominal_mass_kg=0.10,
         friction=0.6,
         build=build_screwdriver,
-        dimensions_m={"handle_length": (0.09, 0.11), "handle_radius": (0.013, 0.016), "shaft_length": (0.08, 0.12)},
+        dimensions_m={
+            "handle_length": (0.09, 0.11),
+            "handle_radius": (0.013, 0.016),
+            "shaft_length": (0.08, 0.12),
+        },
     ),
     ObjectCategory(
         name="drill",
@@ -543,7 +674,12 @@ BUILTIN_CATEGORIES: tuple[ObjectCategory, ...] = (
         nominal_mass_kg=0.20,
         friction=0.5,
         build=build_dustpan,
-        dimensions_m={"depth": (0.16, 0.2), "width": (0.2, 0.24), "wall_height": (0.045, 0.06), "handle_length": (0.1, 0.13)},
+        dimensions_m={
+            "depth": (0.16, 0.2),
+            "width": (0.2, 0.24),
+            "wall_height": (0.045, 0.06),
+            "handle_length": (0.1, 0.13),
+        },
     ),
     ObjectCategory(
         name="banana",

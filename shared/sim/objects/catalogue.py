@@ -42,13 +42,11 @@ import tomllib
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pybullet
 import trimesh
-from scipy.spatial.transform import Rotation
-
 from lensdff.shared.sim.config import (
     CACHE_ENV,
     CATALOGUE_FILENAME,
@@ -63,6 +61,7 @@ from lensdff.shared.sim.config import (
 from lensdff.shared.sim.objects import shapes
 from lensdff.shared.sim.objects.colours import PALETTE, nearest_colour_word
 from lensdff.shared.sim.objects.model import RGB, ObjectCategory, ObjectLibraryError, PartSpec
+from scipy.spatial.transform import Rotation
 
 log = logging.getLogger(__name__)
 
@@ -143,7 +142,9 @@ def _check_fields(
     catalogue: Path,
 ) -> None:
     if not isinstance(entry, dict):
-        raise ObjectLibraryError(f"{where} must be a table, got {type(entry).__name__}", path=catalogue)
+        raise ObjectLibraryError(
+            f"{where} must be a table, got {type(entry).__name__}", path=catalogue
+        )
     for key, value in entry.items():
         if key not in allowed:
             close = difflib.get_close_matches(key, list(allowed), n=1)
@@ -179,8 +180,7 @@ def _colour(value: Any, where: str, catalogue: Path) -> tuple[str, RGB]:
         word = value.strip().lower()
         if word not in PALETTE:
             raise ObjectLibraryError(
-                f"{where}: unknown colour {value!r}; use one of {', '.join(PALETTE)} "
-                "or [r, g, b]",
+                f"{where}: unknown colour {value!r}; use one of {', '.join(PALETTE)} or [r, g, b]",
                 path=catalogue,
             )
         return word, PALETTE[word]
@@ -228,9 +228,13 @@ def _read_object(entry: Any, index: int, catalogue: Path) -> ObjectCategory:
     name = entry["name"].strip()
     where = f"object {name!r}"
     if not name or len(name) > NAME_MAX_LENGTH:
-        raise ObjectLibraryError(f"{where}: name must be 1..{NAME_MAX_LENGTH} characters", path=catalogue)
+        raise ObjectLibraryError(
+            f"{where}: name must be 1..{NAME_MAX_LENGTH} characters", path=catalogue
+        )
     if name.lower() == TABLE.name:
-        raise ObjectLibraryError(f"{where}: {TABLE.name!r} is reserved for the table", path=catalogue)
+        raise ObjectLibraryError(
+            f"{where}: {TABLE.name!r} is reserved for the table", path=catalogue
+        )
     aliases = entry.get("aliases", [])
     if not all(isinstance(a, str) and a.strip() for a in aliases):
         raise ObjectLibraryError(f"{where}: aliases must be non-empty strings", path=catalogue)
@@ -247,7 +251,9 @@ def _read_object(entry: Any, index: int, catalogue: Path) -> ObjectCategory:
     if "mesh" in entry:
         mesh_path = _mesh_path(entry["mesh"], where, catalogue)
         if mesh_path.suffix.lower() == URDF_SUFFIX:
-            specs = _urdf_parts(mesh_path, T_object_mesh, collision, colour_rgb if "colour" in entry else None)
+            specs = _urdf_parts(
+                mesh_path, T_object_mesh, collision, colour_rgb if "colour" in entry else None
+            )
         else:
             pieces = _mesh_pieces(mesh_path, T_object_mesh, collision)
             specs = [PartSpec("body", pieces, colour=colour_rgb)]
@@ -285,7 +291,9 @@ def _escaped(text: str) -> str:
     return text.replace("{", "{{").replace("}", "}}")
 
 
-def _collision_mode(entry: dict[str, Any], where: str, catalogue: Path, default: str = "auto") -> str:
+def _collision_mode(
+    entry: dict[str, Any], where: str, catalogue: Path, default: str = "auto"
+) -> str:
     mode = entry.get("collision", default)
     if mode not in COLLISION_MODES:
         raise ObjectLibraryError(
@@ -302,7 +310,9 @@ def _mesh_path(relative: str, where: str, catalogue: Path) -> Path:
             f"{where}: mesh {relative!r} must be .obj, .stl or .urdf", path=catalogue
         )
     if not path.is_file():
-        raise ObjectLibraryError(f"{where}: mesh file {relative!r} not found at {path}", path=catalogue)
+        raise ObjectLibraryError(
+            f"{where}: mesh file {relative!r} not found at {path}", path=catalogue
+        )
     return path
 
 
@@ -387,9 +397,7 @@ def _hull_of(mesh: trimesh.Trimesh, path: Path) -> trimesh.Trimesh:
 
 
 def _is_convex(mesh: trimesh.Trimesh, hull: trimesh.Trimesh) -> bool:
-    return bool(
-        mesh.is_watertight and mesh.volume >= (1.0 - CONVEX_VOLUME_TOLERANCE) * hull.volume
-    )
+    return bool(mesh.is_watertight and mesh.volume >= (1.0 - CONVEX_VOLUME_TOLERANCE) * hull.volume)
 
 
 def _convex_pieces(mesh: trimesh.Trimesh, collision: str, path: Path) -> list[trimesh.Trimesh]:
@@ -457,7 +465,7 @@ def _vhacd_pieces(mesh: trimesh.Trimesh, path: Path) -> list[trimesh.Trimesh]:
             raise ObjectLibraryError("V-HACD could not decompose the mesh", path=path)
         partial.replace(out)  # atomic: a parallel loader never reads half a file
         source.unlink(missing_ok=True)
-    decomposed = trimesh.load(str(out), force="mesh", process=False)
+    decomposed = cast(trimesh.Trimesh, trimesh.load(str(out), force="mesh", process=False))
     pieces = []
     for component in decomposed.split(only_watertight=False):
         try:
@@ -496,7 +504,9 @@ def _urdf_geometry(
     geometry: ET.Element, T_link_geometry: np.ndarray, urdf: Path, collision: str
 ) -> list[trimesh.Trimesh]:
     """Convex pieces of one <geometry>, in its link's frame."""
-    box, cylinder, sphere, mesh = (geometry.find(tag) for tag in ("box", "cylinder", "sphere", "mesh"))
+    box, cylinder, sphere, mesh = (
+        geometry.find(tag) for tag in ("box", "cylinder", "sphere", "mesh")
+    )
     if box is not None:
         size = [float(v) for v in box.get("size", "").split()]
         return [shapes.transformed(shapes.box(tuple(size)), T_link_geometry)]
@@ -512,7 +522,9 @@ def _urdf_geometry(
             filename = filename.split("/", 3)[-1]  # package://<pkg>/<path>: relative to the URDF
         path = (urdf.parent / filename).resolve()
         if not path.is_file() or path.suffix.lower() not in MESH_SUFFIXES:
-            raise ObjectLibraryError(f"mesh {mesh.get('filename')!r} (OBJ or STL) not found", path=urdf)
+            raise ObjectLibraryError(
+                f"mesh {mesh.get('filename')!r} (OBJ or STL) not found", path=urdf
+            )
         scale = np.eye(4)
         scale[:3, :3] = np.diag([float(v) for v in mesh.get("scale", "1 1 1").split()])
         return _mesh_pieces(path, T_link_geometry @ scale, collision)
@@ -548,7 +560,9 @@ def _urdf_parts(
             )
         parent, child = joint.find("parent"), joint.find("child")
         if parent is None or child is None:
-            raise ObjectLibraryError(f"joint {joint.get('name')!r} lacks parent or child", path=urdf)
+            raise ObjectLibraryError(
+                f"joint {joint.get('name')!r} lacks parent or child", path=urdf
+            )
         parent_of[child.get("link", "")] = (parent.get("link", ""), _origin(joint.find("origin")))
 
     def T_root_link(name: str, depth: int = 0) -> np.ndarray:
@@ -568,7 +582,9 @@ def _urdf_parts(
         for element in elements:
             geometry = element.find("geometry")
             if geometry is None:
-                raise ObjectLibraryError(f"link {name!r} has a <{element.tag}> without <geometry>", path=urdf)
+                raise ObjectLibraryError(
+                    f"link {name!r} has a <{element.tag}> without <geometry>", path=urdf
+                )
             T = T_object_urdf @ T_root_link(name) @ _origin(element.find("origin"))
             pieces.extend(_urdf_geometry(geometry, T, urdf, collision))
         visual = link.find("visual")

@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
-
 from lensdff.shared.sim.config import CATALOGUES_ENV, TABLE
 from lensdff.shared.sim.objects.colours import PALETTE, jittered, nearest_colour_word
 from lensdff.shared.sim.objects.model import (
@@ -149,11 +148,15 @@ class ObjectLibrary:
 
     def _build(self, category: ObjectCategory, seed: int) -> ObjectModel:
         rng = np.random.default_rng([seed & 0xFFFFFFFF, zlib.crc32(category.name.encode())])
-        dims = {k: float(rng.uniform(*category.dimensions_m[k])) for k in sorted(category.dimensions_m)}
+        dims = {
+            k: float(rng.uniform(*category.dimensions_m[k])) for k in sorted(category.dimensions_m)
+        }
         colour_word = category.colours[int(rng.integers(len(category.colours)))]
         specs = _checked_specs(category, dims)
         weighted_volume = _weighted_volume(specs)
-        mass_kg = category.nominal_mass_kg * weighted_volume / self._nominal_weighted_volume(category)
+        mass_kg = (
+            category.nominal_mass_kg * weighted_volume / self._nominal_weighted_volume(category)
+        )
         instance_rgb = category.exact_rgb or _paint(colour_word, rng, category.jitter_colours)
 
         center = _recentring(specs)

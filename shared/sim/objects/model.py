@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import trimesh
@@ -31,7 +32,9 @@ class ObjectLibraryError(BadRequestError, ValueError):
 
     def __init__(self, message: str, *, path: str | Path | None = None) -> None:
         text = f"{path}: {message}" if path is not None else message
-        super().__init__(text, details={"path": str(path)} if path is not None else None)
+        BadRequestError.__init__(
+            self, text, details={"path": str(path)} if path is not None else None
+        )
         self.path = Path(path) if path is not None else None
 
 
@@ -108,7 +111,7 @@ class ObjectModel:
 
     def mesh(self) -> trimesh.Trimesh:
         """All pieces in one mesh (for rendering previews and surface tests, not physics)."""
-        return trimesh.util.concatenate([piece for _, piece in self.pieces()])
+        return cast(trimesh.Trimesh, trimesh.util.concatenate([p for _, p in self.pieces()]))
 
     @property
     def bounds_m(self) -> np.ndarray:
