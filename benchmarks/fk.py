@@ -3,7 +3,10 @@
     python benchmarks/fk.py [--batch 10] [--repeats 300]
 
 Batch 10 is the optimiser's (10 initial grasps, paper Sec. IV). Each timing is the median
-over `--repeats` calls after a warm-up, in milliseconds, float32 on the CPU:
+over `--repeats` calls after a warm-up, in milliseconds, float32 on the CPU, one torch
+thread by default (these tensors are too small for intra-op threads to help). The
+variants run interleaved, one call of each per round, so that load from other processes
+on the machine hits them all alike:
 - `*_fwd_ms`: joints (B, 15) -> all link poses (B, L, 4, 4);
 - `*_fwd_bwd_ms`: the same plus backward of a scalar of every pose;
 - `points_fwd_bwd_ms`: joints + palm pose -> the 512 surface points, forward + backward
@@ -25,22 +28,29 @@ from lensdff.shared.hand.model import HandModel
 from lensdff.shared.hand.params import JOINT_LOWER_RAD, JOINT_UPPER_RAD
 
 
-def median_ms(step: Callable[[], None], repeats: int, warmup: int = 20) -> float:
+def median_ms(
+    steps: dict[str, Callable[[], None]], repeats: int, warmup: int = 20
+) -> dict[str, float]:
+    """Median wall time of each step in ms, the steps interleaved round by round."""
     for _ in range(warmup):
-        step()
-    times = []
+        for step in steps.values():
+            step()
+    times: dict[str, list[float]] = {name: [] for name in steps}
     for _ in range(repeats):
-        start = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
+        for name, step in steps.items():
+            start = time.perf_counter()
+            step()
+            times[name].append(time.perf_counter() - start)
+    return {name: 1e3 * statistics.median(values) for name, values in times.items()}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=10)
     parser.add_argument("--repeats", type=int, default=300)
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
 
     rng = np.random.default_rng(0)
     joints_np = rng.uniform(JOINT_LOWER_RAD, JOINT_UPPER_RAD, size=(args.batch, 15))
@@ -69,13 +79,14 @@ def main() -> None:
         pose = T_world_palm.clone().requires_grad_(True)
         model.surface_points_world(leaf, pose).sum().backward()
 
-    results = {
-        "fk_fwd_ms": median_ms(forward(ours), args.repeats),
-        "fk_fwd_bwd_ms": median_ms(forward_backward(ours), args.repeats),
-        "pk_fwd_ms": median_ms(forward(pk), args.repeats),
-        "pk_fwd_bwd_ms": median_ms(forward_backward(pk), args.repeats),
-        "points_fwd_bwd_ms": median_ms(points_step, args.repeats),
+    steps = {
+        "fk_fwd_ms": forward(ours),
+        "fk_fwd_bwd_ms": forward_backward(ours),
+        "pk_fwd_ms": forward(pk),
+        "pk_fwd_bwd_ms": forward_backward(pk),
+        "points_fwd_bwd_ms": points_step,
     }
+    results = median_ms(steps, args.repeats)
     print(
         f"batch {args.batch}, float32, {torch.get_num_threads()} torch threads, "
         f"median of {args.repeats}"

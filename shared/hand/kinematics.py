@@ -6,8 +6,9 @@ from `structure.JOINTS` (the table the URDF is written from):
 - `HandKinematics`: our own. The five fingers have the same chain, so it poses all five at
   once, one tree level at a time (5 levels: j0, j1, j2, j3, tip), with the joint rotation in
   closed form (Rodrigues, R(a, q) = I + sin q [a]x + (1 - cos q) [a]x^2, folded into the
-  constant joint origin). This is the one the rest of the code uses: `benchmarks/fk.py`
-  measures it faster than pytorch-kinematics at the optimiser's batch size.
+  constant joint origin, so a joint's 4x4 transform is three elementwise ops). This is the
+  one the rest of the code uses: `benchmarks/fk.py` measures it about 3x faster than
+  pytorch-kinematics at the optimiser's batch size, forward and backward.
 - `PkHandKinematics`: pytorch-kinematics on the generated URDF, kept as the independent
   cross-check (`tests/hand`) and for the benchmark. pytorch-kinematics does not apply
   `<mimic>`, so the 15 DoF are expanded to 20 joint values first.
@@ -69,80 +70,65 @@ class HandKinematics:
             frontier = [child for joint in frontier for child in by_parent.get(joint.child, [])]
         self.num_levels = len(levels)
 
-        def tensor(array: np.ndarray) -> torch.Tensor:
-            return torch.as_tensor(np.asarray(array), dtype=dtype, device=self.device)
-
-        # Per level: R_origin, R_origin [a]x, R_origin [a]x^2 (F, 3, 3), p_origin (F, 3), and
-        # which of the 20 URDF joint values turns it (fixed joints read a constant zero).
-        self._r0, self._r1, self._r2, self._p, self._slot = [], [], [], [], []
-        for level in levels:
-            r0, r1, r2, p, slot = [], [], [], [], []
-            for joint in level:
+        # The child pose of joint j at angle q in its parent's frame, T_origin @ Rot(a, q),
+        # written as A0 + sin q A1 + (1 - cos q) A2 with constant 4x4 A0, A1, A2 (Rodrigues:
+        # Rot = I + sin q [a]x + (1 - cos q) [a]x^2), so that all 25 joint transforms come
+        # from three elementwise ops. Shapes (levels, F, 4, 4).
+        a0 = np.zeros((self.num_levels, NUM_FINGERS, 4, 4))
+        a1, a2 = np.zeros_like(a0), np.zeros_like(a0)
+        slots = np.zeros((self.num_levels, NUM_FINGERS), dtype=np.int64)
+        for k, level in enumerate(levels):
+            for f, joint in enumerate(level):
                 origin = link_origin_transform(joint)
-                k = _skew(np.asarray(joint.axis) / np.linalg.norm(joint.axis))
-                r0.append(origin[:3, :3])
-                r1.append(origin[:3, :3] @ k)
-                r2.append(origin[:3, :3] @ k @ k)
-                p.append(origin[:3, 3])
-                slot.append(len(URDF_JOINT_NAMES) if joint.urdf_index is None else joint.urdf_index)
-            self._r0.append(tensor(np.stack(r0)))
-            self._r1.append(tensor(np.stack(r1)))
-            self._r2.append(tensor(np.stack(r2)))
-            self._p.append(tensor(np.stack(p)))
-            self._slot.append(torch.as_tensor(slot, device=self.device))
+                skew = _skew(np.asarray(joint.axis) / np.linalg.norm(joint.axis))
+                a0[k, f] = origin
+                a1[k, f, :3, :3] = origin[:3, :3] @ skew
+                a2[k, f, :3, :3] = origin[:3, :3] @ skew @ skew
+                # Which of the 20 URDF joint values turns it; fixed joints read a zero.
+                slots[k, f] = (
+                    len(URDF_JOINT_NAMES) if joint.urdf_index is None else joint.urdf_index
+                )
+        self._a0, self._a1, self._a2 = (
+            torch.tensor(a, dtype=dtype, device=self.device) for a in (a0, a1, a2)
+        )
+        self._slots = torch.tensor(slots.reshape(-1), device=self.device)
         # Output order: level-major (level, finger) -> LINK_NAMES order (finger, level).
         order = [LINK_INDEX[joint.child] for level in levels for joint in level]
-        self._to_link_order = torch.as_tensor(np.argsort(np.asarray(order)), device=self.device)
         if sorted(order) != list(range(1, len(LINK_NAMES))):
             raise RuntimeError("the hand tree's links do not match LINK_NAMES")
-
-    def rotations_positions(self, joints: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """joints (B, 15) rad -> R_base_link (B, L, 3, 3), p_base_link (B, L, 3)."""
-        _check_joints(joints)
-        batch = joints.shape[0]
-        # 20 URDF values plus a constant 0 that fixed joints read.
-        values = torch.cat([expand_joints_torch(joints), joints.new_zeros(batch, 1)], dim=-1).to(
-            self.dtype
-        )
-        rotation = torch.eye(3, dtype=self.dtype, device=self.device).expand(
-            batch, NUM_FINGERS, 3, 3
-        )
-        position = torch.zeros(batch, NUM_FINGERS, 3, dtype=self.dtype, device=self.device)
-        rotations, positions = [], []
-        for r0, r1, r2, p, slot in zip(
-            self._r0, self._r1, self._r2, self._p, self._slot, strict=True
-        ):
-            angle = values[:, slot][..., None, None]  # (B, F, 1, 1)
-            local = r0 + torch.sin(angle) * r1 + (1.0 - torch.cos(angle)) * r2
-            position = position + (rotation @ p[..., None])[..., 0]
-            rotation = rotation @ local
-            rotations.append(rotation)
-            positions.append(position)
-        rotation_all = torch.stack(rotations, 1).reshape(batch, -1, 3, 3)[:, self._to_link_order]
-        position_all = torch.stack(positions, 1).reshape(batch, -1, 3)[:, self._to_link_order]
-        eye = torch.eye(3, dtype=self.dtype, device=self.device).expand(batch, 1, 3, 3)
-        zero = position_all.new_zeros(batch, 1, 3)
-        return torch.cat([eye, rotation_all], 1), torch.cat([zero, position_all], 1)
+        self._to_link_order = torch.tensor(np.argsort(np.asarray(order)), device=self.device)
+        self._palm = torch.eye(4, dtype=dtype, device=self.device)
 
     def forward(self, joints: torch.Tensor) -> torch.Tensor:
         """joints (B, 15) rad -> T_base_link (B, L, 4, 4), links in LINK_NAMES order."""
-        rotation, position = self.rotations_positions(joints)
-        return homogeneous(rotation, position)
+        _check_joints(joints)
+        batch = joints.shape[0]
+        # 20 URDF values plus a constant 0 that fixed joints read.
+        values = torch.cat([expand_joints_torch(joints), joints.new_zeros(batch, 1)], dim=-1)
+        angle = values.to(self.dtype).index_select(1, self._slots)
+        angle = angle.reshape(batch, self.num_levels, NUM_FINGERS, 1, 1)
+        local = self._a0 + torch.sin(angle) * self._a1 + (1.0 - torch.cos(angle)) * self._a2
+        pose = local[:, 0]  # level 0 hangs off the palm, whose frame is the base frame
+        poses = [pose]
+        for k in range(1, self.num_levels):
+            pose = pose @ local[:, k]
+            poses.append(pose)
+        fingers = (
+            torch.stack(poses, 1).reshape(batch, -1, 4, 4).index_select(1, self._to_link_order)
+        )
+        return torch.cat([self._palm.expand(batch, 1, 4, 4), fingers], dim=1)
 
     __call__ = forward
+
+    def rotations_positions(self, joints: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """joints (B, 15) rad -> R_base_link (B, L, 3, 3), p_base_link (B, L, 3)."""
+        poses = self.forward(joints)
+        return poses[..., :3, :3], poses[..., :3, 3]
 
     def fingertips_base(self, joints: torch.Tensor) -> torch.Tensor:
         """joints (B, 15) -> fingertip positions (B, 5, 3) in the hand base frame, thumb first."""
         _, position = self.rotations_positions(joints)
         return position[:, list(FINGERTIP_LINK_INDEX)]
-
-
-def homogeneous(rotation: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
-    """R (..., 3, 3), p (..., 3) -> T (..., 4, 4)."""
-    top = torch.cat([rotation, position[..., None]], dim=-1)
-    bottom = torch.zeros_like(top[..., :1, :])
-    bottom[..., 0, 3] = 1.0
-    return torch.cat([top, bottom], dim=-2)
 
 
 class PkHandKinematics:

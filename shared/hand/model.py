@@ -9,7 +9,7 @@ from __future__ import annotations
 import functools
 
 import torch
-from lensdff.shared.hand.kinematics import HandKinematics, homogeneous
+from lensdff.shared.hand.kinematics import HandKinematics
 from lensdff.shared.hand.params import FINGERTIP_LINK_INDEX
 from lensdff.shared.hand.structure import T_PALM_BASE
 from lensdff.shared.hand.surface import DEFAULT_NUM_POINTS, pose_points, sample_surface_points
@@ -44,8 +44,7 @@ class HandModel:
 
     def link_poses_world(self, joints: torch.Tensor, T_world_palm: torch.Tensor) -> torch.Tensor:
         """joints (B, 15), T_world_palm (B, 4, 4) -> T_world_link (B, L, 4, 4)."""
-        rotation, position = self.kinematics.rotations_positions(joints)
-        return self.base_in_world(T_world_palm)[:, None] @ homogeneous(rotation, position)
+        return self.base_in_world(T_world_palm)[:, None] @ self.kinematics(joints)
 
     def surface_points_base(self, joints: torch.Tensor) -> torch.Tensor:
         """joints (B, 15) -> surface points (B, N, 3) in the hand base frame."""
@@ -67,8 +66,7 @@ class HandModel:
 
 def _to_world(T_world_base: torch.Tensor, points_base: torch.Tensor) -> torch.Tensor:
     """T (B, 4, 4), points (B, N, 3) -> (B, N, 3)."""
-    rotation = T_world_base[:, None, :3, :3]  # (B, 1, 3, 3)
-    return (rotation * points_base[:, :, None, :]).sum(-1) + T_world_base[:, None, :3, 3]
+    return points_base @ T_world_base[:, :3, :3].transpose(1, 2) + T_world_base[:, None, :3, 3]
 
 
 @functools.lru_cache(maxsize=8)

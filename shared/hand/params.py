@@ -148,12 +148,18 @@ EXPANSION_20_15: np.ndarray = np.eye(NUM_HAND_JOINTS)[EXPAND_INDEX]
 URDF_JOINT_LOWER_RAD: np.ndarray = np.deg2rad(np.tile(HAND.joint_lower_deg, NUM_FINGERS))
 URDF_JOINT_UPPER_RAD: np.ndarray = np.deg2rad(np.tile(HAND.joint_upper_deg, NUM_FINGERS))
 URDF_JOINT_EFFORT_NM: np.ndarray = np.tile(np.asarray(HAND.joint_effort_nm), NUM_FINGERS)
-_DOF_SLOTS = [f * URDF_JOINTS_PER_FINGER + k for f in range(NUM_FINGERS) for k in range(3)]
-JOINT_LOWER_RAD: np.ndarray = URDF_JOINT_LOWER_RAD[_DOF_SLOTS]  # (15,)
-JOINT_UPPER_RAD: np.ndarray = URDF_JOINT_UPPER_RAD[_DOF_SLOTS]  # (15,)
-JOINT_EFFORT_NM: np.ndarray = URDF_JOINT_EFFORT_NM[_DOF_SLOTS]  # (15,)
+# For each of the 15 DoF, its slot among the 20 URDF joints (the inverse of EXPAND_INDEX
+# where that is one-to-one): joints_15 = joints_20[DOF_URDF_SLOT].
+DOF_URDF_SLOT: np.ndarray = np.array(
+    [f * URDF_JOINTS_PER_FINGER + k for f in range(NUM_FINGERS) for k in range(DOF_PER_FINGER)],
+    dtype=np.int64,
+)
+JOINT_LOWER_RAD: np.ndarray = URDF_JOINT_LOWER_RAD[DOF_URDF_SLOT]  # (15,)
+JOINT_UPPER_RAD: np.ndarray = URDF_JOINT_UPPER_RAD[DOF_URDF_SLOT]  # (15,)
+JOINT_EFFORT_NM: np.ndarray = URDF_JOINT_EFFORT_NM[DOF_URDF_SLOT]  # (15,)
 for _array in (
     EXPAND_INDEX,
+    DOF_URDF_SLOT,
     EXPANSION_20_15,
     URDF_JOINT_LOWER_RAD,
     URDF_JOINT_UPPER_RAD,

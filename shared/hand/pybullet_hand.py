@@ -25,19 +25,18 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet
 from lensdff.shared.hand.params import (
+    DOF_URDF_SLOT,
     LINK_NAMES,
     NUM_HAND_JOINTS,
     URDF_JOINT_EFFORT_NM,
     URDF_JOINT_NAMES,
     expand_joints,
 )
-from lensdff.shared.hand.structure import T_BASE_PALM
+from lensdff.shared.hand.structure import T_PALM_BASE
 from lensdff.shared.hand.urdf import hand_urdf
 from scipy.spatial.transform import Rotation
 
 logger = logging.getLogger(__name__)
-
-_DOF_SLOTS = [i for i, name in enumerate(URDF_JOINT_NAMES) if not name.endswith("_j3")]
 
 
 def pose_to_matrix(position: np.ndarray, quaternion_xyzw: np.ndarray) -> np.ndarray:
@@ -124,7 +123,7 @@ def set_base_pose(hand: PybulletHand, T_world_base: np.ndarray) -> None:
 
 def set_palm_pose(hand: PybulletHand, T_world_palm: np.ndarray) -> None:
     """Teleport the hand so that its palm grasp frame is at `T_world_palm` (4, 4)."""
-    set_base_pose(hand, np.asarray(T_world_palm) @ np.linalg.inv(T_BASE_PALM))
+    set_base_pose(hand, np.asarray(T_world_palm) @ T_PALM_BASE)
 
 
 def base_pose(hand: PybulletHand) -> np.ndarray:
@@ -171,7 +170,7 @@ def read_joints(hand: PybulletHand) -> np.ndarray:
     states = pybullet.getJointStates(
         hand.body_id, list(hand.joint_index), physicsClientId=hand.client_id
     )
-    return np.array([state[0] for state in states])[_DOF_SLOTS]
+    return np.array([state[0] for state in states])[DOF_URDF_SLOT]
 
 
 def link_frames_world(hand: PybulletHand) -> np.ndarray:
