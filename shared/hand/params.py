@@ -82,10 +82,13 @@ class HandParams:
     total_mass_kg: float = 1.5
     finger_link_mass_kg: tuple[float, float, float, float, float] = (0.05, 0.08, 0.04, 0.03, 0.001)
     # Palm plate, an axis-aligned box in the hand base frame (mm). The public palm size is
-    # about 125 x 127 x 134 mm overall; the plate is 127 mm wide (y), its inner face sits one
-    # finger radius in front of the finger bases so that flexed fingers close in front of
-    # it, and it is 65 mm thick so that with the thumb mount the palm spans about 122 mm
-    # in x. Its top stays below the lowest finger base; knuckle posts fill the gap.
+    # about 125 x 127 x 134 mm overall. The plate is 127 mm wide (y); its inner face sits
+    # one finger radius in front of the finger bases so that flexed fingers close in front
+    # of it; it is 65 mm thick; its top stays below the lowest finger base, and knuckle
+    # posts fill the gap up to each base. With the thumb mount, the palm link spans
+    # 112 x 127 x 118 mm (x, y, z), a little inside the public overall size (whose axes the
+    # public facts do not name); the finger base positions, which fix the kinematics, are
+    # exact.
     palm_min_mm: tuple[float, float, float] = (-50.0, -63.5, 0.0)
     palm_max_mm: tuple[float, float, float] = (15.0, 63.5, 90.0)
     # The thumb mount: a bar from the palm's inner face out to the thumb's base position,

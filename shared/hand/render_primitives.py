@@ -20,7 +20,9 @@ from pathlib import Path
 
 import numpy as np
 import pybullet
-from lensdff.shared.hand.params import FINGER_NAMES, JOINT_NAMES, NUM_HAND_JOINTS
+import torch
+from lensdff.shared.hand.kinematics import forward_kinematics
+from lensdff.shared.hand.params import FINGER_NAMES, JOINT_NAMES, LINK_NAMES, NUM_HAND_JOINTS
 from lensdff.shared.hand.primitives import (
     PRIMITIVE_TABLE,
     closed_joints,
@@ -133,6 +135,13 @@ def _degrees(values: np.ndarray) -> str:
     return ", ".join(f"{v:g}" for v in np.round(np.rad2deg(values), 2) + 0.0)
 
 
+def _thumb_gaps_mm(hand_joints: np.ndarray) -> dict[str, float]:
+    """Distance from the thumb tip to each fingertip, mm, by our FK."""
+    poses = forward_kinematics(torch.tensor(hand_joints, dtype=torch.float64)[None])[0].numpy()
+    tips = {f: poses[LINK_NAMES.index(f"{f}_tip"), :3, 3] for f in FINGER_NAMES}
+    return {f: 1000.0 * float(np.linalg.norm(tips[f] - tips["thumb"])) for f in FINGER_NAMES}
+
+
 def primitives_markdown(image_dir: str = "img/primitives") -> str:
     """The per-primitive documentation tables, written from the primitive table."""
     lines = []
@@ -146,6 +155,15 @@ def primitives_markdown(image_dir: str = "img/primitives") -> str:
         held = [f for f in FINGER_NAMES if spec.fingers[f].command is None]
         summary = "; ".join(f"c{i} moves {', '.join(fingers)}" for i, fingers in moving.items())
         lines += [f"What moves: {summary}; held: {', '.join(held) or 'none'}.", ""]
+        gaps = {
+            label: _thumb_gaps_mm(q)
+            for label, q in (("open", mapping.open_joints), ("closed", mapping.closed_joints))
+        }
+        gap_text = ", ".join(
+            f"{finger} {gaps['open'][finger]:.0f} -> {gaps['closed'][finger]:.0f}"
+            for finger in FINGER_NAMES[1:]
+        )
+        lines += [f"Thumb tip to fingertip distance (mm), open -> closed: {gap_text}.", ""]
         lines += [f"![{name}, open and closed]({image_dir}/{name}.png)", ""]
         lines += ["| finger | command | open j0, j1, j2 (deg) | closed j0, j1, j2 (deg) |"]
         lines += ["|---|---|---|---|"]
