@@ -115,17 +115,19 @@ class Client:
             raise _error_from_reply(reply.err.payload.to_bytes(), service, verb, timeout_s)
         elapsed = time.monotonic() - started
         if elapsed >= _TIMED_OUT_FRACTION * timeout_s:
-            raise RequestTimeoutError(
-                f"{service}/{verb} gave no answer within {timeout_s:g} s",
-                service=service,
-                verb=verb,
-            )
+            raise _timeout(service, verb, timeout_s)
         raise UnavailableError(
             f"no {service} service answered at {key!r}: is it running and on the same router "
             f"and prefix ({self.keys.prefix!r})? `lensdff health` lists what is up",
             service=service,
             verb=verb,
         )
+
+
+def _timeout(service: str, verb: str, timeout_s: float) -> RequestTimeoutError:
+    return RequestTimeoutError(
+        f"{service}/{verb} gave no answer within {timeout_s:g} s", service=service, verb=verb
+    )
 
 
 def _error_from_reply(payload: bytes, service: str, verb: str, timeout_s: float) -> LensdffError:
@@ -136,11 +138,7 @@ def _error_from_reply(payload: bytes, service: str, verb: str, timeout_s: float)
         # Not one of ours: Zenoh itself reports a query that ran out of time as b"Timeout".
         text = payload.decode("utf-8", "replace")
         if text.strip().lower() == "timeout":
-            return RequestTimeoutError(
-                f"{service}/{verb} gave no answer within {timeout_s:g} s",
-                service=service,
-                verb=verb,
-            )
+            return _timeout(service, verb, timeout_s)
         return InternalError(f"unrecognised error reply: {text[:200]}", service=service, verb=verb)
     error_type = ERROR_TYPES.get(error.code, InternalError)
     return error_type(error.message, service=error.service, verb=error.verb, details=error.details)
