@@ -34,6 +34,9 @@ Pose = Annotated[np.ndarray, ArraySpec("float64", (4, 4), finite=True)]
 Points = Annotated[np.ndarray, ArraySpec("float32", ("N", 3), finite=True)]
 Colors = Annotated[np.ndarray, ArraySpec("uint8", ("N", 3))]
 Features = Annotated[np.ndarray, ArraySpec("float32", ("N", "D"), finite=True)]
+# Per-point vision features travel as IEEE half floats: half the bytes, ample precision.
+PointFeatures = Annotated[np.ndarray, ArraySpec("float16", ("N", "D"), finite=True)]
+Scalars = Annotated[np.ndarray, ArraySpec("float32", ("N",), finite=True)]
 FeatureVector = Annotated[np.ndarray, ArraySpec("float32", ("D",), finite=True)]
 JointVector = Annotated[np.ndarray, ArraySpec("float64", (NUM_HAND_JOINTS,), finite=True)]
 Bytes1D = Annotated[np.ndarray, ArraySpec("uint8", ("N",))]
@@ -106,7 +109,7 @@ class ObjectCloud(Part):
     points_world: Points
     normals_world: Points  # unit normals, (N, 3)
     colors_rgb: Colors
-    features: Features  # raw (un-aligned) vision features, (N, D)
+    features: PointFeatures  # raw (un-aligned) vision features, (N, D), unit norm
 
     @model_validator(mode="after")
     def _same_length(self) -> ObjectCloud:
@@ -117,7 +120,50 @@ class ObjectCloud(Part):
                 f"points_world has {n} rows but normals/colors/features have "
                 f"{len(self.normals_world)}/{len(self.colors_rgb)}/{len(self.features)}"
             )
+        if n == 0:
+            raise ValueError("the cloud is empty (0 points)")
         return self
+
+
+class FeatureField(Part):
+    """A distilled feature field on an object cloud, ready for grasp optimisation.
+
+    Aligned modes (`enhance`, `lensdff`) are rank one: the feature of point i is
+    `scalars[i] * direction` (design.md, "A consequence worth exploiting"), so only the
+    scalars (N,) and the direction (D,) travel. Mode `none` sends the raw features (N, D).
+    """
+
+    points_world: Points
+    normals_world: Points
+    scalars: Scalars | None = None
+    direction: FeatureVector | None = None
+    features: PointFeatures | None = None
+
+    @model_validator(mode="after")
+    def _one_form(self) -> FeatureField:
+        n = len(self.points_world)
+        if n == 0:
+            raise ValueError("the field is empty (0 points)")
+        if len(self.normals_world) != n:
+            raise ValueError(
+                f"points_world has {n} rows but normals_world has {len(self.normals_world)}"
+            )
+        rank_one = self.scalars is not None and self.direction is not None
+        if rank_one == (self.features is not None) or (
+            (self.scalars is None) != (self.direction is None)
+        ):
+            raise ValueError("give either scalars + direction (aligned) or features (raw)")
+        rows = len(self.scalars) if self.scalars is not None else len(self.features)  # type: ignore[arg-type]
+        if rows != n:
+            raise ValueError(f"points_world has {n} rows but the features have {rows}")
+        return self
+
+    @property
+    def feature_dim(self) -> int:
+        if self.direction is not None:
+            return int(self.direction.shape[0])
+        assert self.features is not None
+        return int(self.features.shape[1])
 
 
 class Grasp(Part):
@@ -127,7 +173,8 @@ class Grasp(Part):
     T_world_palm: Pose
     joints_pre_rad: JointVector
     joints_target_rad: JointVector
-    energy: float | None = None
+    energy: float | None = None  # total optimisation energy (lower is better)
+    energy_terms: dict[str, float] = Field(default_factory=dict)  # e.g. feat, norm, collision
     demo_id: str | None = None
 
     @model_validator(mode="after")
@@ -170,16 +217,6 @@ class GraspResult(Part):
     pregrasp_penetration: bool
 
 
-class Demo(Part):
-    """A demonstration: sparse views of one object, its prompt, primitive and expert grasp."""
-
-    object_name: str = Field(min_length=1, max_length=128)
-    prompt: str = Field(min_length=1, max_length=512)
-    primitive: Primitive
-    views: list[Observation] = Field(min_length=1, max_length=32)
-    grasp: Grasp
-
-
 class DemoSummary(Part):
     demo_id: str
     object_name: str
@@ -187,6 +224,7 @@ class DemoSummary(Part):
     primitive: Primitive
     backend: str
     feature_dim: int
+    num_points: int
     created_s: float
 
 
@@ -249,21 +287,43 @@ class TextFeatures(Message):
     features: Features  # (n_prompts, D), unit norm
 
 
+Prompt = Annotated[str, Field(min_length=1, max_length=512)]
+ObjectName = Annotated[str, Field(min_length=1, max_length=128)]
+DemoId = Annotated[str, Field(min_length=1, max_length=128)]
+Mode = Literal["none", "enhance", "lensdff"]
+MODES: tuple[str, ...] = Mode.__args__  # type: ignore[attr-defined]
+
+
 class PerceiveRequest(Message):
+    """One RGB-D view and a prompt: find the prompted object, lift it to 3D with features."""
+
     observation: Observation
-    prompt: str = Field(min_length=1, max_length=512)
+    prompt: Prompt
+    voxel_m: float | None = Field(default=None, gt=0, le=0.1)  # output cloud downsampling
 
 
 class PerceiveReply(Message):
     backend: str
     cloud: ObjectCloud
-    language_feature: FeatureVector  # the prompt's text feature, (D,)
-    confidence: float = Field(ge=0, le=1)
+    mask: Mask  # (H, W) the object's pixels in the view
     bbox_xyxy: tuple[int, int, int, int]
+    language_feature: FeatureVector  # the prompt's text feature, (D,), unit norm
+    score: float  # cosine of the chosen cluster's pooled feature with the prompt
+    candidate_scores: list[float]  # every cluster's score, best first
+    timings_s: dict[str, float] = Field(default_factory=dict)
 
 
 class DemoAddRequest(Message):
-    demo: Demo
+    """A demonstration, already perceived: one object cloud per view, and the expert grasp."""
+
+    object_name: ObjectName
+    prompt: Prompt
+    primitive: Primitive
+    backend: str  # the vision-language backend that made the clouds' features
+    language_feature: FeatureVector  # the demo prompt's text feature, (D,)
+    views: list[ObjectCloud] = Field(min_length=1, max_length=32)
+    grasp: Grasp
+    voxel_m: float | None = Field(default=None, gt=0, le=0.1)
 
 
 class DemoAddReply(Message):
@@ -272,23 +332,99 @@ class DemoAddReply(Message):
 
 class DemoListRequest(Message):
     primitive: Primitive | None = None
-    object_name: str | None = None
+    object_name: ObjectName | None = None
 
 
 class DemoList(Message):
     demos: list[DemoSummary]
 
 
+class DemoGetRequest(Message):
+    demo_id: DemoId
+
+
+class DemoGetReply(Message):
+    demo: DemoSummary
+    cloud: ObjectCloud  # the fused cloud with raw features
+    language_feature: FeatureVector
+    grasp: Grasp
+
+
+class DemoDeleteRequest(Message):
+    demo_id: DemoId
+
+
+class DemoDeleteReply(Message):
+    demo_id: str
+
+
+class FieldRequest(Message):
+    """Retrieve a demo for a test object and align both fields to the test prompt."""
+
+    primitive: Primitive
+    backend: str
+    test_views: list[ObjectCloud] = Field(min_length=1, max_length=32)  # fused if several
+    test_language_feature: FeatureVector  # the test prompt's text feature, (D,)
+    mode: Mode = "lensdff"
+    demo_id: DemoId | None = None  # skip retrieval and use this demo
+    voxel_m: float | None = Field(default=None, gt=0, le=0.1)
+
+
+class FieldReply(Message):
+    demo: DemoSummary
+    demo_grasp: Grasp
+    demo_field: FeatureField
+    test_field: FeatureField
+    similarity: float  # s = cos(demo prompt feature, test prompt feature), Eq. 2
+    tau: float
+    branch: Literal["own", "fused", "raw"]  # which language vectors were used
+    retrieval_scores: dict[str, float]  # demo id -> cosine with the test prompt
+    timings_s: dict[str, float] = Field(default_factory=dict)
+
+
+class OptimizeRequest(Message):
+    """Feature-matching grasp optimisation (paper, Sec. III-D) on given fields."""
+
+    primitive: Primitive
+    demo_field: FeatureField
+    demo_grasp: Grasp
+    test_field: FeatureField
+    num_grasps: int = Field(default=10, ge=1, le=100)
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    table_z_m: float | None = None  # the support plane's height, for the collision term
+
+
+class SampleRequest(Message):
+    """The normal-based grasp sampler alone (the paper's "grasp sampler" baseline)."""
+
+    primitive: Primitive
+    points_world: Points
+    normals_world: Points | None = None
+    num_grasps: int = Field(default=10, ge=1, le=100)
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    table_z_m: float | None = None
+
+
 class GraspRequest(Message):
-    prompt: str = Field(min_length=1, max_length=512)
+    """The robot-facing call: views in order of preference, a prompt and a primitive."""
+
+    prompt: Prompt
     primitive: Primitive
     observations: list[Observation] = Field(min_length=1, max_length=32)
     num_grasps: int = Field(default=10, ge=1, le=100)
+    mode: Mode = "lensdff"
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    table_z_m: float | None = None
+    sampler_only: bool = False  # skip optimisation: the sampler baseline
 
 
 class GraspReply(Message):
-    grasps: list[Grasp]
+    grasps: list[Grasp]  # best (lowest energy) first
+    view_index: int | None = None  # which observation the object was found in
+    demo_id: str | None = None
+    similarity: float | None = None
     timings_s: dict[str, float] = Field(default_factory=dict)
+    skipped_views: list[str] = Field(default_factory=list)  # why earlier views were passed
 
 
 class SceneRequest(Message):

@@ -59,15 +59,31 @@ def observations(draw: st.DrawFn, max_side: int = 8) -> m.Observation:
 
 
 @st.composite
-def clouds(draw: st.DrawFn, max_points: int = 16, max_dim: int = 8) -> m.ObjectCloud:
-    n = draw(st.integers(0, max_points))
-    d = draw(st.integers(1, max_dim))
+def clouds(draw: st.DrawFn, max_points: int = 16, dim: int | None = None) -> m.ObjectCloud:
+    n = draw(st.integers(1, max_points))
+    d = dim if dim is not None else draw(st.integers(1, 8))
     return m.ObjectCloud(
         points_world=draw(float_array("float32", (n, 3))),
         normals_world=draw(float_array("float32", (n, 3))),
         colors_rgb=draw(hnp.arrays(np.uint8, (n, 3))),
-        features=draw(float_array("float32", (n, d))),
+        features=draw(float_array("float16", (n, d))),
     )
+
+
+@st.composite
+def fields(draw: st.DrawFn, dim: int = 4, max_points: int = 12) -> m.FeatureField:
+    n = draw(st.integers(1, max_points))
+    common = dict(
+        points_world=draw(float_array("float32", (n, 3))),
+        normals_world=draw(float_array("float32", (n, 3))),
+    )
+    if draw(st.booleans()):
+        return m.FeatureField(
+            **common,
+            scalars=draw(float_array("float32", (n,))),
+            direction=draw(float_array("float32", (dim,))),
+        )
+    return m.FeatureField(**common, features=draw(float_array("float16", (n, dim))))
 
 
 primitives = st.sampled_from(m.PRIMITIVES)
@@ -82,6 +98,7 @@ def grasps(draw: st.DrawFn) -> m.Grasp:
         joints_pre_rad=draw(joints),
         joints_target_rad=draw(joints),
         energy=draw(st.none() | st.floats(-1e6, 1e6)),
+        energy_terms=draw(st.dictionaries(names, st.floats(-1e6, 1e6), max_size=3)),
         demo_id=draw(st.none() | names),
     )
 
@@ -112,14 +129,6 @@ grasp_results = st.builds(
     contacts_at_gravity=st.integers(0, 20),
     pregrasp_penetration=st.booleans(),
 )
-demos = st.builds(
-    m.Demo,
-    object_name=names,
-    prompt=prompts,
-    primitive=primitives,
-    views=st.lists(observations(max_side=4), min_size=1, max_size=2),
-    grasp=grasps(),
-)
 demo_summaries = st.builds(
     m.DemoSummary,
     demo_id=names,
@@ -128,6 +137,7 @@ demo_summaries = st.builds(
     primitive=primitives,
     backend=names,
     feature_dim=st.integers(1, 1024),
+    num_points=st.integers(1, 10**6),
     created_s=st.floats(0, 2e9),
 )
 
@@ -142,12 +152,82 @@ def text_features(draw: st.DrawFn) -> m.TextFeatures:
 def perceive_replies(draw: st.DrawFn) -> m.PerceiveReply:
     cloud = draw(clouds())
     d = cloud.features.shape[1]
+    h, w = draw(st.integers(1, 8)), draw(st.integers(1, 8))
     return m.PerceiveReply(
         backend=draw(names),
         cloud=cloud,
-        language_feature=draw(float_array("float32", (d,))),
-        confidence=draw(st.floats(0, 1)),
+        mask=draw(hnp.arrays(np.bool_, (h, w))),
         bbox_xyxy=draw(st.tuples(*[st.integers(0, 640)] * 4)),
+        language_feature=draw(float_array("float32", (d,))),
+        score=draw(st.floats(-1, 1)),
+        candidate_scores=draw(st.lists(st.floats(-1, 1), max_size=4)),
+        timings_s=draw(st.dictionaries(names, st.floats(0, 100), max_size=3)),
+    )
+
+
+@st.composite
+def demo_add_requests(draw: st.DrawFn) -> m.DemoAddRequest:
+    d = draw(st.integers(1, 8))
+    return m.DemoAddRequest(
+        object_name=draw(names),
+        prompt=draw(prompts),
+        primitive=draw(primitives),
+        backend=draw(names),
+        language_feature=draw(float_array("float32", (d,))),
+        views=draw(st.lists(clouds(dim=d), min_size=1, max_size=3)),
+        grasp=draw(grasps()),
+        voxel_m=draw(st.none() | st.floats(0.001, 0.1)),
+    )
+
+
+@st.composite
+def demo_get_replies(draw: st.DrawFn) -> m.DemoGetReply:
+    cloud = draw(clouds())
+    return m.DemoGetReply(
+        demo=draw(demo_summaries),
+        cloud=cloud,
+        language_feature=draw(float_array("float32", (cloud.features.shape[1],))),
+        grasp=draw(grasps()),
+    )
+
+
+@st.composite
+def field_requests(draw: st.DrawFn) -> m.FieldRequest:
+    d = draw(st.integers(1, 8))
+    return m.FieldRequest(
+        primitive=draw(primitives),
+        backend=draw(names),
+        test_views=draw(st.lists(clouds(dim=d), min_size=1, max_size=2)),
+        test_language_feature=draw(float_array("float32", (d,))),
+        mode=draw(st.sampled_from(m.MODES)),
+        demo_id=draw(st.none() | names),
+    )
+
+
+@st.composite
+def field_replies(draw: st.DrawFn) -> m.FieldReply:
+    return m.FieldReply(
+        demo=draw(demo_summaries),
+        demo_grasp=draw(grasps()),
+        demo_field=draw(fields()),
+        test_field=draw(fields()),
+        similarity=draw(st.floats(-1, 1)),
+        tau=draw(st.floats(-1, 1)),
+        branch=draw(st.sampled_from(["own", "fused", "raw"])),
+        retrieval_scores=draw(st.dictionaries(names, st.floats(-1, 1), max_size=3)),
+    )
+
+
+@st.composite
+def sample_requests(draw: st.DrawFn) -> m.SampleRequest:
+    n = draw(st.integers(1, 12))
+    return m.SampleRequest(
+        primitive=draw(primitives),
+        points_world=draw(float_array("float32", (n, 3))),
+        normals_world=draw(st.none() | float_array("float32", (n, 3))),
+        num_grasps=draw(st.integers(1, 100)),
+        seed=draw(st.integers(0, 1000)),
+        table_z_m=draw(st.none() | st.floats(-1, 1)),
     )
 
 
@@ -186,9 +266,31 @@ MESSAGES: dict[type[m.Message], st.SearchStrategy[Any]] = {
     ),
     m.TextRequest: st.builds(m.TextRequest, prompts=st.lists(prompts, min_size=1, max_size=5)),
     m.TextFeatures: text_features(),
-    m.PerceiveRequest: st.builds(m.PerceiveRequest, observation=observations(), prompt=prompts),
+    m.PerceiveRequest: st.builds(
+        m.PerceiveRequest,
+        observation=observations(),
+        prompt=prompts,
+        voxel_m=st.none() | st.floats(0.001, 0.1),
+    ),
     m.PerceiveReply: perceive_replies(),
-    m.DemoAddRequest: st.builds(m.DemoAddRequest, demo=demos),
+    m.DemoAddRequest: demo_add_requests(),
+    m.DemoGetRequest: st.builds(m.DemoGetRequest, demo_id=names),
+    m.DemoGetReply: demo_get_replies(),
+    m.DemoDeleteRequest: st.builds(m.DemoDeleteRequest, demo_id=names),
+    m.DemoDeleteReply: st.builds(m.DemoDeleteReply, demo_id=names),
+    m.FieldRequest: field_requests(),
+    m.FieldReply: field_replies(),
+    m.OptimizeRequest: st.builds(
+        m.OptimizeRequest,
+        primitive=primitives,
+        demo_field=fields(),
+        demo_grasp=grasps(),
+        test_field=fields(),
+        num_grasps=st.integers(1, 100),
+        seed=st.integers(0, 1000),
+        table_z_m=st.none() | st.floats(-1, 1),
+    ),
+    m.SampleRequest: sample_requests(),
     m.DemoAddReply: st.builds(m.DemoAddReply, demo=demo_summaries),
     m.DemoListRequest: st.builds(
         m.DemoListRequest, primitive=st.none() | primitives, object_name=st.none() | names
@@ -200,11 +302,19 @@ MESSAGES: dict[type[m.Message], st.SearchStrategy[Any]] = {
         primitive=primitives,
         observations=st.lists(observations(max_side=4), min_size=1, max_size=2),
         num_grasps=st.integers(1, 100),
+        mode=st.sampled_from(m.MODES),
+        seed=st.integers(0, 1000),
+        table_z_m=st.none() | st.floats(-1, 1),
+        sampler_only=st.booleans(),
     ),
     m.GraspReply: st.builds(
         m.GraspReply,
         grasps=st.lists(grasps(), max_size=3),
+        view_index=st.none() | st.integers(0, 31),
+        demo_id=st.none() | names,
+        similarity=st.none() | st.floats(-1, 1),
         timings_s=st.dictionaries(names, st.floats(0, 100), max_size=3),
+        skipped_views=st.lists(st.text(max_size=40), max_size=3),
     ),
     m.SceneRequest: st.builds(
         m.SceneRequest,

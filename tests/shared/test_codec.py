@@ -189,15 +189,17 @@ def test_nan_is_refused_where_finite_is_required() -> None:
         points_world=np.zeros((2, 3), np.float32),
         normals_world=np.zeros((2, 3), np.float32),
         colors_rgb=np.zeros((2, 3), np.uint8),
-        features=np.zeros((2, 4), np.float32),
+        features=np.zeros((2, 4), np.float16),
     )
     frame = bytearray(
         codec.encode_frame(
             m.PerceiveReply(
                 backend="b",
                 cloud=cloud,
+                mask=np.zeros((2, 2), bool),
                 language_feature=np.zeros(4, np.float32),
-                confidence=1,
+                score=1.0,
+                candidate_scores=[1.0],
                 bbox_xyxy=(0, 0, 1, 1),
             )
         )
