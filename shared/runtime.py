@@ -27,6 +27,7 @@ from typing import Any, ClassVar
 
 import zenoh
 from lensdff.shared import __version__
+from lensdff.shared.client import Client
 from lensdff.shared.codec import ENCODING_JSON, decode, encode
 from lensdff.shared.config import RuntimeSettings, add_runtime_arguments, runtime_settings
 from lensdff.shared.errors import BadRequestError, BusyError, InternalError, LensdffError
@@ -67,8 +68,14 @@ class Service:
         self._in_flight_changed = threading.Condition()
         self._stop = threading.Event()
         self._executor: ThreadPoolExecutor | None = None
+        self._client: Client | None = None
         self.serve("health", self._health)
         self.serve("ping", self._ping)
+
+    @classmethod
+    def from_args(cls, settings: RuntimeSettings, args: argparse.Namespace) -> Service:
+        """Build from parsed flags; services with flags of their own override this."""
+        return cls(settings)
 
     # ---- what subclasses use ------------------------------------------------------
     def serve(self, verb: str, handler: Handler) -> None:
@@ -78,6 +85,13 @@ class Service:
     def backends(self) -> dict[str, str]:
         """Backend names for health (e.g. the vision-language model in use)."""
         return {}
+
+    @property
+    def client(self) -> Client:
+        """A client on this service's own session, for calls to other services."""
+        if self._client is None:
+            raise RuntimeError(f"{self.name} is not running: no session to call other services")
+        return self._client
 
     @property
     def stopping(self) -> threading.Event:
@@ -98,6 +112,7 @@ class Service:
             if self._stop.is_set():
                 return
             raise
+        self._client = Client(session, self.settings.prefix)
         self._executor = ThreadPoolExecutor(
             self.settings.workers, thread_name_prefix=f"{self.name}-worker"
         )
@@ -278,7 +293,7 @@ def run_service(
         parser.error(str(error))
     configure_logging(settings.log_level, service_type.name)
     try:
-        service_type(settings).run()
+        service_type.from_args(settings, args).run()
     except LensdffError as error:
         log.error("%s", error)
         return 1

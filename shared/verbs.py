@@ -11,17 +11,35 @@ from dataclasses import dataclass
 
 from lensdff.shared.keys import SERVICES
 from lensdff.shared.messages import (
+    DemoAddReply,
+    DemoAddRequest,
+    DemoDeleteReply,
+    DemoDeleteRequest,
+    DemoGetReply,
+    DemoGetRequest,
+    DemoList,
+    DemoListRequest,
     EvaluateReply,
     EvaluateRequest,
+    FieldReply,
+    FieldRequest,
+    GraspReply,
+    GraspRequest,
     Health,
     HealthRequest,
     Message,
     ObserveReply,
     ObserveRequest,
+    OptimizeRequest,
+    PerceiveReply,
+    PerceiveRequest,
     PingReply,
     PingRequest,
+    SampleRequest,
     SceneReply,
     SceneRequest,
+    TextFeatures,
+    TextRequest,
 )
 
 
@@ -79,6 +97,84 @@ SERVICE_VERBS["evaluator"] = (
         EvaluateRequest,
         EvaluateReply,
         "PyBullet grasp trials: time held, the >0/1/2/3 s buckets, contacts, penetration",
+        max_payload_bytes=16 * MiB,
+    ),
+)
+
+
+SERVICE_VERBS["perception"] = (
+    VerbContract(
+        "embed_text",
+        TextRequest,
+        TextFeatures,
+        "prompts -> unit language features (n, D) (plain JSON request; works with curl)",
+        max_payload_bytes=256 * KiB,
+    ),
+    VerbContract(
+        "observe",
+        PerceiveRequest,
+        PerceiveReply,
+        "one RGB-D view + prompt -> the object's points, normals, colours, features, mask",
+        max_payload_bytes=32 * MiB,
+    ),
+)
+SERVICE_VERBS["distill"] = (
+    VerbContract(
+        "demos/add",
+        DemoAddRequest,
+        DemoAddReply,
+        "store a demonstration (perceived views + prompt + primitive + expert grasp)",
+        max_payload_bytes=64 * MiB,
+    ),
+    VerbContract(
+        "demos/list",
+        DemoListRequest,
+        DemoList,
+        "stored demos, optionally filtered by primitive or object (plain JSON)",
+        max_payload_bytes=64 * KiB,
+    ),
+    VerbContract(
+        "demos/get",
+        DemoGetRequest,
+        DemoGetReply,
+        "one stored demo: fused cloud with raw features, prompt feature, grasp",
+        max_payload_bytes=64 * KiB,
+    ),
+    VerbContract(
+        "demos/delete",
+        DemoDeleteRequest,
+        DemoDeleteReply,
+        "remove a stored demo (plain JSON)",
+        max_payload_bytes=64 * KiB,
+    ),
+    VerbContract(
+        "field",
+        FieldRequest,
+        FieldReply,
+        "retrieve a demo for a test cloud + prompt and align both fields (Eq. 1-3)",
+        max_payload_bytes=64 * MiB,
+    ),
+)
+SERVICE_VERBS["planner"] = (
+    VerbContract(
+        "grasp",
+        GraspRequest,
+        GraspReply,
+        "views + prompt + primitive -> ranked grasps (calls perception and distill)",
+        max_payload_bytes=64 * MiB,
+    ),
+    VerbContract(
+        "optimize",
+        OptimizeRequest,
+        GraspReply,
+        "feature-matching grasp optimisation on given demo and test fields",
+        max_payload_bytes=64 * MiB,
+    ),
+    VerbContract(
+        "sample",
+        SampleRequest,
+        GraspReply,
+        "the normal-based grasp sampler alone (the paper's sampler baseline)",
         max_payload_bytes=16 * MiB,
     ),
 )

@@ -1,0 +1,169 @@
+"""Demos from simulation, the stand-in for teleoperation (`lensdff demo record`).
+
+Render the demo views of an object, perceive it in each view, then search grasps of the
+primitive with the normal-based sampler (planner `sample`) and keep one that the evaluator
+holds for 3 s without pre-grasp penetration; store it in distill (`demos/add`).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from lensdff.shared.client import Client
+from lensdff.shared.errors import NotFoundError
+from lensdff.shared.messages import (
+    DemoAddReply,
+    DemoAddRequest,
+    DemoSummary,
+    EvaluateReply,
+    EvaluateRequest,
+    GraspReply,
+    ObjectCloud,
+    ObserveReply,
+    ObserveRequest,
+    PerceiveReply,
+    PerceiveRequest,
+    SampleRequest,
+    Scene,
+    SceneReply,
+    SceneRequest,
+)
+
+log = logging.getLogger(__name__)
+
+HOLD_BUCKET = "3"  # a demo grasp must hold longer than 3 s, as the benchmark's success
+
+
+@dataclass(frozen=True)
+class RecordSettings:
+    grasps_per_round: int = 16  # sampled and evaluated together
+    max_rounds: int = 6  # give up after this many rounds without a holding grasp
+    sample_voxel_m: float = 0.004  # fused cloud resolution sent to the sampler
+    timeout_s: float = 120.0
+
+
+class NoHoldingGraspError(NotFoundError):
+    """The sampler found no grasp that held; try another primitive, object or more rounds."""
+
+
+def scene_of(client: Client, seed: int, objects: list[str], timeout_s: float = 60.0) -> Scene:
+    reply = client.request(
+        "evaluator",
+        "scene",
+        SceneRequest(seed=seed, objects=objects, n_objects=len(objects)),
+        timeout_s=timeout_s,
+    )
+    assert isinstance(reply, SceneReply)
+    return reply.scene
+
+
+def perceive_views(
+    client: Client, scene: Scene, target: str, prompt: str, timeout_s: float = 60.0
+) -> list[PerceiveReply]:
+    """The demo views of `target`, each perceived with `prompt`; views without it skipped."""
+    observed = client.request(
+        "evaluator",
+        "observe",
+        ObserveRequest(scene=scene, view_set="demo", target=target),
+        timeout_s=timeout_s,
+    )
+    assert isinstance(observed, ObserveReply)
+    perceived = []
+    for index, view in enumerate(observed.observations):
+        try:
+            reply = client.request(
+                "perception",
+                "observe",
+                PerceiveRequest(observation=view, prompt=prompt),
+                timeout_s=timeout_s,
+            )
+        except NotFoundError as error:
+            log.warning("demo view %d of %s: %s", index, target, error.message)
+            continue
+        assert isinstance(reply, PerceiveReply)
+        perceived.append(reply)
+    if not perceived:
+        raise NotFoundError(f"perception found {prompt!r} in none of the demo views of {target}")
+    return perceived
+
+
+def _fused_points(clouds: list[ObjectCloud]) -> tuple[np.ndarray, np.ndarray]:
+    points = np.concatenate([c.points_world for c in clouds]).astype(np.float32)
+    normals = np.concatenate([c.normals_world for c in clouds]).astype(np.float32)
+    return points, normals
+
+
+def record_demo(
+    client: Client,
+    scene: Scene,
+    object_name: str,
+    primitive: str,
+    prompt: str,
+    *,
+    settings: RecordSettings = RecordSettings(),
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> DemoSummary:
+    """Perceive, search a holding grasp, store: the new demo's summary."""
+    perceived = perceive_views(client, scene, object_name, prompt, settings.timeout_s)
+    clouds = [p.cloud for p in perceived]
+    points, normals = _fused_points(clouds)
+    table_z = float(scene.table_height_m)
+    for round_index in range(settings.max_rounds):
+        sampled = client.request(
+            "planner",
+            "sample",
+            SampleRequest(
+                primitive=primitive,  # type: ignore[arg-type]
+                points_world=points,
+                normals_world=normals,
+                num_grasps=settings.grasps_per_round,
+                seed=seed * 1000 + round_index,
+                table_z_m=table_z,
+            ),
+            timeout_s=settings.timeout_s,
+        )
+        assert isinstance(sampled, GraspReply)
+        evaluated = client.request(
+            "evaluator",
+            "evaluate",
+            EvaluateRequest(scene=scene, target=object_name, grasps=sampled.grasps),
+            timeout_s=settings.timeout_s,
+        )
+        assert isinstance(evaluated, EvaluateReply)
+        held = [
+            i
+            for i, result in enumerate(evaluated.results)
+            if result.held_over_s.get(HOLD_BUCKET) and not result.pregrasp_penetration
+        ]
+        if progress is not None:
+            progress(
+                f"{object_name}/{primitive}: round {round_index + 1}, "
+                f"{len(held)}/{len(evaluated.results)} held"
+            )
+        if held:
+            grasp = sampled.grasps[held[0]]
+            added = client.request(
+                "distill",
+                "demos/add",
+                DemoAddRequest(
+                    object_name=object_name,
+                    prompt=prompt,
+                    primitive=primitive,  # type: ignore[arg-type]
+                    backend=perceived[0].backend,
+                    language_feature=perceived[0].language_feature,
+                    views=clouds,
+                    grasp=grasp,
+                ),
+                timeout_s=settings.timeout_s,
+            )
+            assert isinstance(added, DemoAddReply)
+            return added.demo
+    raise NoHoldingGraspError(
+        f"no sampled {primitive} grasp of {object_name} held for 3 s in "
+        f"{settings.max_rounds * settings.grasps_per_round} trials",
+        details={"object": object_name, "primitive": primitive},
+    )
