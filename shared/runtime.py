@@ -293,7 +293,15 @@ def run_service(
         parser.error(str(error))
     configure_logging(settings.log_level, service_type.name)
     try:
-        service_type.from_args(settings, args).run()
+        service = service_type.from_args(settings, args)
+    except ValueError as error:  # a setting that makes no sense: say which, do not trace
+        log.error("%s", error)
+        return 2
+    except LensdffError as error:  # e.g. weights missing
+        log.error("%s", error)
+        return 1
+    try:
+        service.run()
     except LensdffError as error:
         log.error("%s", error)
         return 1

@@ -15,6 +15,7 @@ Frames and shapes:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -98,3 +99,25 @@ def normalize(x: np.ndarray, axis: int = -1, eps: float = 1e-8) -> np.ndarray:
     x = np.asarray(x, dtype=np.float32)
     norm = np.linalg.norm(x, axis=axis, keepdims=True)
     return x / np.maximum(norm, eps)
+
+
+def load_backend(
+    name: str, weights: Path | None = None, device: str = "cpu"
+) -> VisionLanguageBackend:
+    """The backend `name` ("embedded" or "clip") with its weights on `device`.
+
+    `embedded` without `weights` loads the weights shipped in this package; `clip` needs a
+    local CLIP directory or file. Missing or unreadable weights raise `WeightsError`
+    (an `UnavailableError`) naming the path and what was expected.
+    """
+    if name == "embedded":
+        from lensdff.perception.embedded import load_embedded_backend
+
+        return load_embedded_backend(weights, device=device)
+    if name == "clip":
+        from lensdff.perception.clip import load_clip_backend
+
+        if weights is None:
+            raise ValueError("the clip backend needs a weights directory or file")
+        return load_clip_backend(weights, device=device)
+    raise ValueError(f"unknown vision-language backend {name!r}; choose embedded or clip")

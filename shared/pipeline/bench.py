@@ -1,0 +1,224 @@
+"""The simulation benchmark over the live services (paper, Sec. IV-A protocol).
+
+For every test scene: render the test views, ask the planner's `grasp` endpoint for each
+target (single view with fallback), run the returned grasps in the evaluator and count how
+many were held longer than 0/1/2/3 s. The same scenes and seeds for every method:
+
+- `sampler`: the normal-based initialisation alone (`sampler_only`),
+- `none`: optimisation on raw vision features, no alignment,
+- `enhance`: + language feature enhancement (Eq. 1),
+- `lensdff`: + test-time language alignment (Eq. 2-3).
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from lensdff.shared.client import Client
+from lensdff.shared.errors import LensdffError
+from lensdff.shared.messages import (
+    EvaluateReply,
+    EvaluateRequest,
+    GraspReply,
+    GraspRequest,
+    ObserveReply,
+    ObserveRequest,
+    Scene,
+)
+from lensdff.shared.pipeline.plan import TEST_SCENES, TestScene, TestTarget
+from lensdff.shared.pipeline.record import scene_of
+
+METHODS: tuple[str, ...] = ("sampler", "none", "enhance", "lensdff")
+BUCKETS: tuple[str, ...] = ("3", "2", "1", "0")
+
+
+@dataclass
+class TargetOutcome:
+    method: str
+    layout: int
+    scene_seed: int
+    target: str
+    primitive: str
+    prompt: str
+    held_s: list[float] = field(default_factory=list)  # one per evaluated grasp
+    held_over: dict[str, int] = field(default_factory=dict)  # bucket -> grasps held longer
+    view_index: int | None = None
+    demo_id: str | None = None
+    similarity: float | None = None
+    timings_s: dict[str, float] = field(default_factory=dict)
+    error: str | None = None
+
+
+@dataclass
+class BenchmarkResult:
+    outcomes: list[TargetOutcome]
+    layouts: list[int]
+    num_grasps: int
+    wall_s: float
+
+    def grasps(self, method: str) -> int:
+        return sum(len(o.held_s) if o.error is None else 0 for o in self._of(method)) + sum(
+            self.num_grasps for o in self._of(method) if o.error is not None
+        )
+
+    def _of(self, method: str) -> list[TargetOutcome]:
+        return [o for o in self.outcomes if o.method == method]
+
+    def fraction(self, method: str, bucket: str) -> float:
+        """Held > bucket seconds over all grasps asked for (a failed request counts 0)."""
+        total = len(self._of(method)) * self.num_grasps
+        held = sum(o.held_over.get(bucket, 0) for o in self._of(method))
+        return held / total if total else 0.0
+
+    def fraction_by_layout(self, method: str, bucket: str) -> list[float]:
+        values = []
+        for layout in self.layouts:
+            chosen = [o for o in self._of(method) if o.layout == layout]
+            total = len(chosen) * self.num_grasps
+            values.append(sum(o.held_over.get(bucket, 0) for o in chosen) / total if total else 0)
+        return values
+
+    def stage_medians(self, method: str) -> dict[str, float]:
+        stages: dict[str, list[float]] = {}
+        for outcome in self._of(method):
+            for stage, seconds in outcome.timings_s.items():
+                stages.setdefault(stage, []).append(seconds)
+        return {stage: statistics.median(values) for stage, values in sorted(stages.items())}
+
+    def methods(self) -> list[str]:
+        return [m for m in METHODS if self._of(m)] + sorted(
+            {o.method for o in self.outcomes} - set(METHODS)
+        )
+
+    def to_json(self) -> dict:
+        return {
+            "layouts": self.layouts,
+            "num_grasps": self.num_grasps,
+            "wall_s": self.wall_s,
+            "summary": {
+                method: {
+                    **{f"held_over_{b}s": self.fraction(method, b) for b in BUCKETS},
+                    "by_layout_held_over_3s": self.fraction_by_layout(method, "3"),
+                    "stage_medians_s": self.stage_medians(method),
+                }
+                for method in self.methods()
+            },
+            "outcomes": [asdict(o) for o in self.outcomes],
+        }
+
+    def write_json(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(self.to_json(), indent=2))
+
+
+def layout_seed(scene: TestScene, layout: int) -> int:
+    """Scene seed of a layout: the same objects, placed differently for each layout."""
+    return scene.seed + 100 * layout
+
+
+def run_target(
+    client: Client,
+    scene: Scene,
+    target: TestTarget,
+    method: str,
+    views: ObserveReply,
+    *,
+    layout: int,
+    num_grasps: int,
+    seed: int,
+    timeout_s: float,
+) -> TargetOutcome:
+    outcome = TargetOutcome(
+        method, layout, scene.seed, target.object_name, target.primitive, target.prompt
+    )
+    started = time.perf_counter()
+    try:
+        reply = client.request(
+            "planner",
+            "grasp",
+            GraspRequest(
+                prompt=target.prompt,
+                primitive=target.primitive,  # type: ignore[arg-type]
+                observations=views.observations,
+                num_grasps=num_grasps,
+                mode="lensdff" if method == "sampler" else method,  # type: ignore[arg-type]
+                seed=seed,
+                table_z_m=scene.table_height_m,
+                sampler_only=method == "sampler",
+            ),
+            timeout_s=timeout_s,
+        )
+        assert isinstance(reply, GraspReply)
+        round_trip = time.perf_counter() - started
+        outcome.view_index = reply.view_index
+        outcome.demo_id = reply.demo_id
+        outcome.similarity = reply.similarity
+        outcome.timings_s = dict(reply.timings_s)
+        # What the robot's caller waited for beyond the planner's own stages.
+        outcome.timings_s["transport"] = max(
+            0.0, round_trip - reply.timings_s.get("total", round_trip)
+        )
+        started = time.perf_counter()
+        evaluated = client.request(
+            "evaluator",
+            "evaluate",
+            EvaluateRequest(scene=scene, target=target.object_name, grasps=reply.grasps),
+            timeout_s=timeout_s,
+        )
+        assert isinstance(evaluated, EvaluateReply)
+        outcome.timings_s["evaluation"] = time.perf_counter() - started
+    except LensdffError as error:
+        outcome.error = f"{error.code}: {error.message}"
+        return outcome
+    outcome.held_s = [r.held_s for r in evaluated.results]
+    outcome.held_over = {
+        b: sum(bool(r.held_over_s.get(b)) for r in evaluated.results) for b in BUCKETS
+    }
+    return outcome
+
+
+def run_benchmark(
+    client: Client,
+    methods: Sequence[str] = METHODS,
+    *,
+    scenes: Iterable[TestScene] = TEST_SCENES,
+    layouts: Sequence[int] = (0,),
+    num_grasps: int = 10,
+    timeout_s: float = 300.0,
+    progress: Callable[[TargetOutcome], None] | None = None,
+) -> BenchmarkResult:
+    started = time.perf_counter()
+    outcomes = []
+    for layout in layouts:
+        for test_scene in scenes:
+            seed = layout_seed(test_scene, layout)
+            scene = scene_of(client, seed, test_scene.objects)
+            for target in test_scene.targets:
+                views = client.request(
+                    "evaluator",
+                    "observe",
+                    ObserveRequest(scene=scene, view_set="test", target=target.object_name),
+                    timeout_s=timeout_s,
+                )
+                assert isinstance(views, ObserveReply)
+                for method in methods:
+                    outcome = run_target(
+                        client,
+                        scene,
+                        target,
+                        method,
+                        views,
+                        layout=layout,
+                        num_grasps=num_grasps,
+                        seed=seed,
+                        timeout_s=timeout_s,
+                    )
+                    outcomes.append(outcome)
+                    if progress is not None:
+                        progress(outcome)
+    return BenchmarkResult(outcomes, list(layouts), num_grasps, time.perf_counter() - started)

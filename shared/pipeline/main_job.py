@@ -1,0 +1,196 @@
+"""The main job (`lensdff run`) and the benchmark (`lensdff benchmark`, benchmarks/sim.py).
+
+1. start the local stack (router + four services as processes), or use the one running;
+2. make sure the demo store holds the demos the test targets need (record missing ones
+   in simulation; they persist, so later runs load them);
+3. for every test scene and target: render the test views, ask the planner's `grasp`
+   endpoint (single view with fallback), run the grasps in the evaluator;
+4. write the report (Markdown, JSON, success chart, pictures of grasps).
+Everything crosses Zenoh exactly as it would across hosts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from lensdff.shared.client import Client
+from lensdff.shared.errors import LensdffError
+from lensdff.shared.messages import DemoList, DemoListRequest
+from lensdff.shared.pipeline.bench import (
+    METHODS,
+    BenchmarkResult,
+    TargetOutcome,
+    run_benchmark,
+)
+from lensdff.shared.pipeline.plan import TEST_SCENES, DemoScene, DemoSpec, demo_specs
+from lensdff.shared.pipeline.record import NoHoldingGraspError, record_demo, scene_of
+from lensdff.shared.pipeline.report import success_table, write_report
+from lensdff.shared.stack import LocalStack, default_run_dir
+from tqdm import tqdm
+
+QUICK_METHODS = ("sampler", "lensdff")
+FULL_LAYOUTS = (0, 1, 2)
+
+
+def needed_primitives() -> set[str]:
+    return {t.primitive for scene in TEST_SCENES for t in scene.targets}
+
+
+def ensure_demos(client: Client, *, full: bool, timeout_s: float = 120.0) -> list[str]:
+    """Record the demos the benchmark needs that the store lacks; returns what was done."""
+    listed = client.request("distill", "demos/list", DemoListRequest(), timeout_s=timeout_s)
+    assert isinstance(listed, DemoList)
+    have = {(d.object_name, d.primitive, d.prompt) for d in listed.demos}
+    have_primitives = {d.primitive for d in listed.demos}
+    wanted: list[tuple[DemoScene, DemoSpec]] = []
+    for scene, spec in demo_specs():
+        if (spec.object_name, spec.primitive, spec.prompt) in have:
+            continue
+        if not full and spec.primitive not in needed_primitives():
+            continue
+        wanted.append((scene, spec))
+    notes = []
+    if not wanted:
+        return [f"demo store holds {len(listed.demos)} demos; nothing to record"]
+    bar = tqdm(wanted, desc="recording demos", unit="demo")
+    for scene_spec, spec in bar:
+        if not full and spec.primitive in have_primitives:
+            continue  # quick: one demo per primitive is enough
+        scene = scene_of(client, scene_spec.seed, list(scene_spec.objects))
+        try:
+            summary = record_demo(
+                client,
+                scene,
+                spec.object_name,
+                spec.primitive,
+                spec.prompt,
+                progress=lambda text: bar.set_postfix_str(text),
+            )
+        except NoHoldingGraspError as error:
+            notes.append(f"skipped {spec.object_name}/{spec.primitive}: {error.message}")
+            continue
+        have_primitives.add(spec.primitive)
+        notes.append(f"recorded {summary.demo_id}")
+    missing = needed_primitives() - have_primitives
+    if missing:
+        notes.append(f"no demo for {', '.join(sorted(missing))}: those targets will fail")
+    return notes
+
+
+def _progress_bar(total: int) -> tuple[tqdm, object]:
+    bar = tqdm(total=total, desc="grasping", unit="target")
+
+    def update(outcome: TargetOutcome) -> None:
+        held = outcome.held_over.get("3", 0)
+        bar.set_postfix_str(
+            f"{outcome.target} [{outcome.method}] held {held}/{len(outcome.held_s)}"
+            + (f" ({outcome.error[:40]})" if outcome.error else "")
+        )
+        bar.update()
+
+    return bar, update
+
+
+def benchmark(
+    client: Client,
+    methods: Sequence[str],
+    layouts: Sequence[int],
+    num_grasps: int,
+) -> BenchmarkResult:
+    total = len(layouts) * sum(len(s.targets) for s in TEST_SCENES) * len(methods)
+    bar, update = _progress_bar(total)
+    try:
+        return run_benchmark(
+            client,
+            methods,
+            layouts=layouts,
+            num_grasps=num_grasps,
+            progress=update,  # type: ignore[arg-type]
+        )
+    finally:
+        bar.close()
+
+
+def summary_line(result: BenchmarkResult) -> str:
+    """`sampler_held3s=... none_held3s=... enhance_held3s=... lensdff_held3s=...`"""
+    fields = [f"{m}_held3s={result.fraction(m, '3'):.3f}" for m in METHODS if m in result.methods()]
+    if "lensdff" in result.methods():
+        fields.append(f"lensdff_held0s={result.fraction('lensdff', '0'):.3f}")
+    first = result.methods()[0] if result.methods() else None
+    fields.append(f"grasps={result.grasps(first) if first else 0}")
+    return " ".join(fields)
+
+
+def _stack_for(run_dir: Path) -> tuple[LocalStack, bool]:
+    existing = LocalStack.load(run_dir)
+    if existing is not None and all(p.alive() for p in existing.processes.values()):
+        return existing, False
+    stack = LocalStack(run_dir=run_dir)
+    print(f"starting the local stack (router on {stack.endpoint} + 4 services) ...", flush=True)
+    started = time.monotonic()
+    try:
+        stack.up(timeout_s=300.0)
+    except LensdffError:
+        stack.down()
+        raise
+    print(f"stack up in {time.monotonic() - started:.1f} s; logs in {run_dir}", flush=True)
+    return stack, True
+
+
+def add_arguments(parser: argparse.ArgumentParser, *, main_job: bool) -> None:
+    parser.add_argument("--out", type=Path, default=Path("lensdff-report"), help="report folder")
+    parser.add_argument("--run-dir", type=Path, default=None, help="default ~/.lensdff/stack")
+    parser.add_argument("--grasps", type=int, default=10, help="grasps per target (paper: 10)")
+    parser.add_argument("--full", action="store_true", help="all methods, 3 layouts, all demos")
+    parser.add_argument(
+        "--methods", default=None, help=f"comma-separated subset of {', '.join(METHODS)}"
+    )
+    parser.add_argument("--layouts", type=int, default=None, help="scene layouts (seeds)")
+    parser.add_argument("--json", type=Path, default=None, help="also write the table here")
+    if main_job:
+        parser.add_argument(
+            "--keep-stack", action="store_true", help="leave the stack running afterwards"
+        )
+
+
+def run(args: argparse.Namespace, *, main_job: bool) -> int:
+    methods = (
+        tuple(m.strip() for m in args.methods.split(",") if m.strip())
+        if args.methods
+        else (METHODS if args.full or not main_job else QUICK_METHODS)
+    )
+    unknown = set(methods) - set(METHODS)
+    if unknown:
+        raise ValueError(f"unknown methods {sorted(unknown)}; choose from {', '.join(METHODS)}")
+    layouts = tuple(range(args.layouts)) if args.layouts else (FULL_LAYOUTS if args.full else (0,))
+    stack, started_here = _stack_for(args.run_dir or default_run_dir())
+    try:
+        with stack.connect() as client:
+            for note in ensure_demos(client, full=args.full):
+                print(note, flush=True)
+            result = benchmark(client, methods, layouts, args.grasps)
+    finally:
+        if started_here and not getattr(args, "keep_stack", False):
+            stack.down()
+    report = write_report(result, args.out)
+    if args.json is not None:
+        result.write_json(args.json)
+    print(success_table(result))
+    print(f"report: {report}")
+    print(summary_line(result))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """benchmarks/sim.py: the benchmark with every method by default."""
+    parser = argparse.ArgumentParser(prog="benchmarks/sim.py", description=__doc__)
+    add_arguments(parser, main_job=False)
+    return run(parser.parse_args(argv), main_job=False)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,120 @@
+"""The benchmark report: a Markdown file with the success table, per-target outcomes and
+stage timings, and a bar chart of the success table (PNG)."""
+
+from __future__ import annotations
+
+import statistics
+from pathlib import Path
+
+from lensdff.shared.pipeline.bench import BUCKETS, BenchmarkResult
+
+
+def success_table(result: BenchmarkResult) -> str:
+    lines = [
+        "| method | " + " | ".join(f"held > {b} s" for b in BUCKETS) + " | grasps |",
+        "|---|" + "---|" * (len(BUCKETS) + 1),
+    ]
+    for method in result.methods():
+        cells = []
+        for bucket in BUCKETS:
+            cell = f"{100 * result.fraction(method, bucket):.1f} %"
+            by_layout = result.fraction_by_layout(method, bucket)
+            if len(by_layout) > 1:
+                cell += f" ± {100 * statistics.stdev(by_layout):.1f}"
+            cells.append(cell)
+        count = sum(1 for o in result.outcomes if o.method == method) * result.num_grasps
+        lines.append(f"| {method} | " + " | ".join(cells) + f" | {count} |")
+    return "\n".join(lines)
+
+
+def stage_table(result: BenchmarkResult) -> str:
+    stages = sorted({s for m in result.methods() for s in result.stage_medians(m)})
+    lines = [
+        "| method | " + " | ".join(stages) + " |",
+        "|---|" + "---|" * len(stages),
+    ]
+    for method in result.methods():
+        medians = result.stage_medians(method)
+        lines.append(
+            f"| {method} | "
+            + " | ".join(f"{medians[s]:.3f}" if s in medians else "" for s in stages)
+            + " |"
+        )
+    return "\n".join(lines)
+
+
+def target_table(result: BenchmarkResult) -> str:
+    lines = [
+        "| layout | scene | target | primitive | method | view | demo | held > 3 s | error |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for o in result.outcomes:
+        held = f"{o.held_over.get('3', 0)}/{len(o.held_s)}" if o.error is None else ""
+        lines.append(
+            f"| {o.layout} | {o.scene_seed} | {o.target} | {o.primitive} | {o.method} | "
+            f"{'' if o.view_index is None else o.view_index} | {o.demo_id or ''} | {held} | "
+            f"{(o.error or '').replace('|', '/')[:80]} |"
+        )
+    return "\n".join(lines)
+
+
+def success_chart(result: BenchmarkResult, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = result.methods()
+    fig, ax = plt.subplots(figsize=(7, 3.6), dpi=120)
+    width = 0.8 / max(1, len(methods))
+    for index, method in enumerate(methods):
+        values = [100 * result.fraction(method, b) for b in BUCKETS]
+        positions = [k + index * width for k in range(len(BUCKETS))]
+        ax.bar(positions, values, width, label=method)
+    ax.set_xticks([k + 0.4 - width / 2 for k in range(len(BUCKETS))])
+    ax.set_xticklabels([f"held > {b} s" for b in BUCKETS])
+    ax.set_ylabel("grasps (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(
+        f"simulated grasp success, {result.grasps(methods[0]) if methods else 0} grasps per method"
+    )
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_report(
+    result: BenchmarkResult, out_dir: Path, pictures: list[Path] | None = None
+) -> Path:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    chart = out_dir / "success.png"
+    success_chart(result, chart)
+    result.write_json(out_dir / "benchmark.json")
+    parts = [
+        "# LensDFF simulation benchmark",
+        "",
+        f"Layouts: {result.layouts}; {result.num_grasps} grasps per target; "
+        f"wall time {result.wall_s:.0f} s.",
+        "",
+        "![success](success.png)",
+        "",
+        "## Success (fraction of grasps held longer than each duration)",
+        "",
+        success_table(result),
+        "",
+        "## Median time per stage (s)",
+        "",
+        stage_table(result),
+        "",
+        "## Targets",
+        "",
+        target_table(result),
+    ]
+    if pictures:
+        parts += ["", "## Best grasps", ""]
+        parts += [f"![{p.stem}]({p.name})" for p in pictures]
+    report = out_dir / "report.md"
+    report.write_text("\n".join(parts) + "\n")
+    return report
