@@ -1,12 +1,21 @@
-# The stack on one host: a Zenoh router (with the REST plugin on :8000) and the four
-# services as Zenoh clients of it. Multicast scouting does not cross the Docker bridge,
-# so every service connects to tcp/zenoh:7447 explicitly.
+# The stack on one host: a Zenoh router (zenohd, REST plugin on :8000) and the four services
+# as Zenoh clients of it. Multicast scouting does not cross the Docker bridge, so every
+# service connects to tcp/zenoh:7447 explicitly. docs/deployment.md explains every part;
+# tests/deploy/ checks this file and runs its environment without Docker.
+#
+#   docker compose up -d                                    # CPU stack
+#   docker compose --profile gpu up -d --scale perception=0 # perception on the GPU instead
+#   docker compose -f compose.yaml -f compose.tls.yaml up -d  # TLS + user/password
+x-build: &build
+  context: .
+  dockerfile: docker/Dockerfile
+  args:
+    TORCH_VARIANT: cpu
+    TORCH_INDEX_URL: ${TORCH_INDEX_URL:-}
+
 x-service: &service
-  build:
-    context: .
-    dockerfile: docker/Dockerfile
   restart: unless-stopped
-  environment:
+  environment: &environment
     LENSDFF_ZENOH_CONNECT: tcp/zenoh:7447
     LENSDFF_PREFIX: ${LENSDFF_PREFIX:-lensdff}
   depends_on:
@@ -16,10 +25,12 @@ x-service: &service
 services:
   zenoh:
     image: eclipse/zenoh:1.10.2
-    command: ["--rest-http-port", "8000"]
+    command: ["-c", "/etc/zenoh/router.json5", "--rest-http-port", "8000"]
+    volumes:
+      - ./docker/zenoh/router.json5:/etc/zenoh/router.json5:ro
     ports:
-      - "7447:7447"
-      - "8000:8000"
+      - "7447:7447"  # Zenoh clients from outside the stack
+      - "8000:8000"  # HTTP through the REST plugin
     restart: unless-stopped
     healthcheck:
       # The router answers its own admin space over REST once it is up (busybox wget).
@@ -30,21 +41,86 @@ services:
 
   perception:
     <<: *service
-    build: {context: ., dockerfile: docker/Dockerfile, target: perception}
+    image: lensdff-perception:cpu
+    build:
+      <<: *build
+      target: perception
+    healthcheck:
+      test: ["CMD", "lensdff", "health", "perception", "--timeout-s", "3"]
+      interval: 15s
+      timeout: 10s
+      retries: 3
+      start_period: 120s
+
+  # The gpu profile: perception with the CUDA build of torch on one NVIDIA GPU. Set
+  # TORCH_CUDA_INDEX_URL to a CUDA wheel index of PyTorch before building.
+  perception-gpu:
+    <<: *service
+    profiles: [gpu]
+    image: lensdff-perception:cuda
+    build:
+      <<: *build
+      target: perception
+      args:
+        TORCH_VARIANT: cuda
+        TORCH_INDEX_URL: ${TORCH_CUDA_INDEX_URL:-}
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: 1
+              capabilities: [gpu]
+    healthcheck:
+      test: ["CMD", "lensdff", "health", "perception", "--timeout-s", "3"]
+      interval: 15s
+      timeout: 10s
+      retries: 3
+      start_period: 120s
 
   distill:
     <<: *service
-    build: {context: ., dockerfile: docker/Dockerfile, target: distill}
+    image: lensdff-distill:cpu
+    build:
+      <<: *build
+      target: distill
     volumes:
-      - demo-store:/data
+      - demo-store:/data  # LENSDFF_HOME in the image: the demo store survives restarts
+    healthcheck:
+      test: ["CMD", "lensdff", "health", "distill", "--timeout-s", "3"]
+      interval: 15s
+      timeout: 10s
+      retries: 3
+      start_period: 60s
 
   planner:
     <<: *service
-    build: {context: ., dockerfile: docker/Dockerfile, target: planner}
+    image: lensdff-planner:cpu
+    build:
+      <<: *build
+      target: planner
+    healthcheck:
+      test: ["CMD", "lensdff", "health", "planner", "--timeout-s", "3"]
+      interval: 15s
+      timeout: 10s
+      retries: 3
+      start_period: 60s
 
   evaluator:
     <<: *service
-    build: {context: ., dockerfile: docker/Dockerfile, target: evaluator}
+    image: lensdff-evaluator:cpu
+    build:
+      <<: *build
+      target: evaluator
+    environment:
+      <<: *environment
+      LENSDFF_EVAL_WORKERS: ${LENSDFF_EVAL_WORKERS:-2}  # PyBullet trial processes
+    healthcheck:
+      test: ["CMD", "lensdff", "health", "evaluator", "--timeout-s", "3"]
+      interval: 15s
+      timeout: 10s
+      retries: 3
+      start_period: 60s
 
 volumes:
   demo-store:

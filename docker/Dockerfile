@@ -1,40 +1,76 @@
 # One image per service, from one file: `docker build -f docker/Dockerfile --target planner .`
-# Dependencies are installed before the source is copied, so editing code rebuilds fast.
+# (compose.yaml builds all four). Configuration is by environment variables only (README).
+#
+# Build arguments:
+#   TORCH_VARIANT    cpu (default) or cuda: which torch build the image must contain; the
+#                    build fails if the index served the other one.
+#   TORCH_INDEX_URL  the wheel index torch==2.13.0 comes from (empty: pip's default index,
+#                    which may serve a CUDA build on Linux). Set it to a CPU or a CUDA wheel
+#                    index of PyTorch, or a mirror of one (docs/deployment.md).
+#
+# Layer order keeps rebuilds fast: system packages, torch, the other dependencies (from
+# pyproject.toml alone), and only then the source.
 ARG PYTHON_VERSION=3.11
 FROM python:${PYTHON_VERSION}-slim AS base
+# open3d 0.20 links libGL, libEGL, libX11 (via libgl1), libudev and libusb; torch needs libgomp.
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 \
+    && apt-get install -y --no-install-recommends \
+        libusb-1.0-0 libgl1 libegl1 libudev1 libgomp1 \
     && rm -rf /var/lib/apt/lists/*
-RUN useradd --create-home --uid 10001 lensdff
+RUN useradd --create-home --uid 10001 lensdff \
+    && mkdir -p /data \
+    && chown lensdff:lensdff /data
 WORKDIR /app
-# torch first, pinned: the CPU build by default (give PIP_EXTRA_INDEX_URL for another).
-ARG TORCH_SPEC=torch==2.13.0
-RUN pip install --no-cache-dir "${TORCH_SPEC}"
+
+ARG TORCH_VARIANT=cpu
+ARG TORCH_INDEX_URL=
+RUN if [ -n "${TORCH_INDEX_URL}" ]; then \
+        pip install --no-cache-dir --index-url "${TORCH_INDEX_URL}" "torch==2.13.0"; \
+    else \
+        pip install --no-cache-dir "torch==2.13.0"; \
+    fi \
+    && python -c "import sys, torch; cuda = torch.version.cuda; want = '${TORCH_VARIANT}'; \
+ok = (want == 'cpu' and cuda is None) or (want == 'cuda' and cuda is not None); \
+print('torch', torch.__version__, 'cuda', cuda); \
+sys.exit(0 if ok else f'TORCH_VARIANT={want} but the index served torch {torch.__version__} \
+(cuda {cuda}): set TORCH_INDEX_URL to a {want} wheel index')"
+
 COPY pyproject.toml README.md ./
-RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml','rb'))['project']['dependencies']))" > /tmp/requirements.txt \
-    && pip install --no-cache-dir -r /tmp/requirements.txt
+RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt \
+    && pip install --no-cache-dir -r /tmp/requirements.txt \
+    && rm /tmp/requirements.txt
+
 COPY shared ./shared
 COPY services ./services
 RUN pip install --no-cache-dir --no-deps . && rm -rf /app/build
+
 USER lensdff
+# LENSDFF_HOME is the state directory; compose mounts the demo store's named volume there.
 ENV LENSDFF_ZENOH_MODE=client \
     LENSDFF_ZENOH_CONNECT=tcp/zenoh:7447 \
     LENSDFF_HOME=/data \
+    PYTHONUNBUFFERED=1 \
     HF_HUB_OFFLINE=1 \
     TRANSFORMERS_OFFLINE=1
 
+# Each health check asks the service's own `health` verb over Zenoh: the CLI waits up to
+# 5 s for the router, then 3 s for the reply; exit 1 when the service does not answer.
 FROM base AS perception
-HEALTHCHECK --interval=10s --timeout=5s --start-period=60s CMD ["lensdff", "health", "perception", "--timeout-s", "3"]
+HEALTHCHECK --interval=15s --timeout=10s --start-period=120s --retries=3 \
+    CMD ["lensdff", "health", "perception", "--timeout-s", "3"]
 ENTRYPOINT ["lensdff-perception"]
 
 FROM base AS distill
-HEALTHCHECK --interval=10s --timeout=5s --start-period=30s CMD ["lensdff", "health", "distill", "--timeout-s", "3"]
+HEALTHCHECK --interval=15s --timeout=10s --start-period=60s --retries=3 \
+    CMD ["lensdff", "health", "distill", "--timeout-s", "3"]
 ENTRYPOINT ["lensdff-distill"]
 
 FROM base AS planner
-HEALTHCHECK --interval=10s --timeout=5s --start-period=30s CMD ["lensdff", "health", "planner", "--timeout-s", "3"]
+HEALTHCHECK --interval=15s --timeout=10s --start-period=60s --retries=3 \
+    CMD ["lensdff", "health", "planner", "--timeout-s", "3"]
 ENTRYPOINT ["lensdff-planner"]
 
 FROM base AS evaluator
-HEALTHCHECK --interval=10s --timeout=5s --start-period=30s CMD ["lensdff", "health", "evaluator", "--timeout-s", "3"]
+HEALTHCHECK --interval=15s --timeout=10s --start-period=60s --retries=3 \
+    CMD ["lensdff", "health", "evaluator", "--timeout-s", "3"]
 ENTRYPOINT ["lensdff-evaluator"]
