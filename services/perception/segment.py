@@ -569,17 +569,20 @@ def segment(
         )
 
     height, width = view.shape
+    boxes = [padded_box(c.bbox_xyxy, height, width, config) for c in candidates]
+    with _timed(timings_s, "encode"):
+        # One network batch when the backend offers it (not part of the contract).
+        encode_crops = getattr(backend, "encode_crops", None)
+        if callable(encode_crops):
+            dense_crops = list(encode_crops(view.rgb, boxes))
+        else:
+            dense_crops = [backend.encode_crop(view.rgb, box) for box in boxes]
     scores: list[float] = []
     pixel_features: list[np.ndarray] = []
-    for candidate in candidates:
-        with _timed(timings_s, "encode"):
-            dense = backend.encode_crop(
-                view.rgb, padded_box(candidate.bbox_xyxy, height, width, config)
-            )
-        with _timed(timings_s, "pool"):
-            features = dense.sample(candidate.uv)  # (M, D), raw per-pixel features
-            pooled = normalize(features.mean(axis=0))
-            scores.append(float(pooled @ prompt))
+    with _timed(timings_s, "pool"):
+        for candidate, dense in zip(candidates, dense_crops, strict=True):
+            features = dense.sample(candidate.uv)  # (M, D) raw per-pixel features
+            scores.append(float(normalize(features.mean(axis=0)) @ prompt))
             pixel_features.append(features)
     best = int(np.argmax(scores))
     if scores[best] < threshold:
