@@ -71,6 +71,28 @@ def build_parser() -> argparse.ArgumentParser:
     schema.add_argument("names", nargs="*", help="only these messages/parts")
 
     commands.add_parser("router", help="run the embedded zenoh router (see lensdff-router)")
+
+    from lensdff.shared.pipeline import commands as jobs
+    from lensdff.shared.pipeline import main_job
+
+    run = commands.add_parser(
+        "run",
+        parents=[runtime],
+        help="the main job: stack, demos, grasps on the test scenes, evaluation, report",
+    )
+    main_job.add_arguments(run, main_job=True)
+    bench = commands.add_parser(
+        "benchmark", parents=[runtime], help="the simulation benchmark, every method"
+    )
+    main_job.add_arguments(bench, main_job=False)
+    demo = commands.add_parser("demo", help="add, record, list, export demos")
+    jobs.add_demo_arguments(demo, parents=[runtime])
+    grasp = commands.add_parser(
+        "grasp", parents=[runtime], help="grasp an object of a simulated scene via the planner"
+    )
+    jobs.add_grasp_arguments(grasp)
+    commands.add_parser("train-vision", help="train the embedded vision model (see --help)")
+    commands.add_parser("render-grasp", help="picture of a hand grasping an object (PNG)")
     return parser
 
 
@@ -80,6 +102,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         from lensdff.shared.router import main as router_main
 
         return router_main(argv[1:])
+    if argv[:1] == ["train-vision"]:
+        from lensdff.perception.training import train_vision_main
+
+        return train_vision_main(argv[1:])
+    if argv[:1] == ["render-grasp"]:
+        from lensdff.evaluator.render import render_grasp_main
+
+        return render_grasp_main(argv[1:])
     args = build_parser().parse_args(argv)
     configure_logging("WARNING", "lensdff")
     try:
@@ -91,6 +121,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _ping(args)
         if args.command == "schema":
             return _schema(args)
+        if args.command in ("run", "benchmark"):
+            from lensdff.shared.pipeline.main_job import run
+
+            return run(args, main_job=args.command == "run")
+        if args.command == "demo":
+            from lensdff.shared.pipeline.commands import demo_main
+
+            return demo_main(args)
+        if args.command == "grasp":
+            from lensdff.shared.pipeline.commands import grasp_main
+
+            return grasp_main(args)
     except LensdffError as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

@@ -224,7 +224,7 @@ class DemoSummary(Part):
     primitive: Primitive
     backend: str
     feature_dim: int
-    num_points: int
+    num_points: int | None = None
     created_s: float
 
 

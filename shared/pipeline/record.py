@@ -49,11 +49,19 @@ class NoHoldingGraspError(NotFoundError):
     """The sampler found no grasp that held; try another primitive, object or more rounds."""
 
 
-def scene_of(client: Client, seed: int, objects: list[str], timeout_s: float = 60.0) -> Scene:
+def scene_of(
+    client: Client, seed: int, objects: list[str] | None, timeout_s: float = 60.0
+) -> Scene:
+    """The evaluator's scene for `seed` with `objects` (None: three random objects)."""
+    request = (
+        SceneRequest(seed=seed, objects=objects, n_objects=len(objects))
+        if objects
+        else SceneRequest(seed=seed)
+    )
     reply = client.request(
         "evaluator",
         "scene",
-        SceneRequest(seed=seed, objects=objects, n_objects=len(objects)),
+        request,
         timeout_s=timeout_s,
     )
     assert isinstance(reply, SceneReply)
