@@ -322,6 +322,21 @@ def test_single_state_dict_file_loads_the_same_model(
     np.testing.assert_allclose(single.encode_text(["mug"]), backend.encode_text(["mug"]), atol=1e-6)
 
 
+def test_vocab_and_merges_tokenizer_layout_loads(
+    backend: ClipBackend, clip_dir: Path, tmp_path: Path
+) -> None:
+    """Older CLIP repositories ship vocab.json + merges.txt instead of tokenizer.json."""
+    legacy = tmp_path / "legacy"
+    shutil.copytree(clip_dir, legacy)
+    (legacy / "tokenizer.json").unlink()
+    (legacy / "vocab.json").write_text(json.dumps(backend.tokenizer.get_vocab()))
+    (legacy / "merges.txt").write_text("#version: 0.2\n")
+    prompts = ["a red mug", "cat"]
+    np.testing.assert_allclose(
+        load_clip_backend(legacy).encode_text(prompts), backend.encode_text(prompts), atol=1e-6
+    )
+
+
 def test_preprocessor_config_sets_the_normalisation(clip_dir: Path, tmp_path: Path) -> None:
     custom = tmp_path / "custom"
     shutil.copytree(clip_dir, custom)
