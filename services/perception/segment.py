@@ -74,6 +74,8 @@ class SegmentConfig:
     crop_pad_fraction: float = 0.1  # of the box's larger side, on each side
     crop_pad_min_px: int = 8
     threshold: float = 0.2  # default cosine threshold; each backend should pass its own
+    # (the perception service passes `PerceptionConfig.select_threshold`)
+    score_max_pixels: int = 1024  # a candidate's score pools at most this many of its pixels
     # -- output cloud
     normal_knn: int = 20
     random_seed: int = 0  # RANSAC sampling, so a view always segments the same way
@@ -578,12 +580,12 @@ def segment(
         else:
             dense_crops = [backend.encode_crop(view.rgb, box) for box in boxes]
     scores: list[float] = []
-    pixel_features: list[np.ndarray] = []
     with _timed(timings_s, "pool"):
         for candidate, dense in zip(candidates, dense_crops, strict=True):
-            features = dense.sample(candidate.uv)  # (M, D) raw per-pixel features
+            # An even subsample scores as well as all pixels; only the winner needs them all.
+            step = max(1, -(-len(candidate.uv) // config.score_max_pixels))
+            features = dense.sample(candidate.uv[::step])  # (<= score_max_pixels, D)
             scores.append(float(normalize(features.mean(axis=0)) @ prompt))
-            pixel_features.append(features)
     best = int(np.argmax(scores))
     if scores[best] < threshold:
         raise NotFoundError(
@@ -593,7 +595,9 @@ def segment(
         )
 
     winner = candidates[best]
-    uv, points_world, features = winner.uv, winner.points_world, pixel_features[best]
+    with _timed(timings_s, "pool"):
+        features = dense_crops[best].sample(winner.uv)  # (N, D) raw per-pixel features
+    uv, points_world = winner.uv, winner.points_world
     with _timed(timings_s, "normals"):
         normals_world = _normals_toward_camera(
             points_world, view.camera_position_world, config.normal_knn
