@@ -227,8 +227,15 @@ def backproject(
     y = (v.astype(np.float32) - np.float32(K[1, 2])) * (z / np.float32(K[1, 1]))
     R = np.asarray(T_world_camera[:3, :3], dtype=np.float32)
     t = np.asarray(T_world_camera[:3, 3], dtype=np.float32)
-    points_camera = np.stack([x, y, z], axis=1)
-    points_world = points_camera @ R.T + t
+    # Column by column rather than `points @ R.T`: a threaded BLAS call on a busy machine
+    # took 100 ms here against 5 ms for these element-wise loops.
+    points_world = np.empty((len(z), 3), dtype=np.float32)
+    for i in range(3):
+        column = points_world[:, i]
+        np.multiply(x, R[i, 0], out=column)
+        column += y * R[i, 1]
+        column += z * R[i, 2]
+        column += t[i]
     return points_world.astype(np.float32, copy=False), np.stack([u, v], axis=1).astype(np.int32)
 
 
@@ -287,7 +294,12 @@ class Plane:
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
         """(N,) float32 metres, positive on the camera's side."""
-        return points @ self.normal.astype(np.float32) + np.float32(self.offset)
+        n = self.normal.astype(np.float32)
+        distance = points[:, 0] * n[0]  # element-wise: see `backproject` on BLAS
+        distance += points[:, 1] * n[1]
+        distance += points[:, 2] * n[2]
+        distance += np.float32(self.offset)
+        return distance
 
 
 def fit_table_plane(
