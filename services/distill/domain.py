@@ -247,6 +247,32 @@ def _check_mode(mode: str) -> None:
         raise BadRequestError(f"unknown distill mode {mode!r}; expected one of {MODES}")
 
 
+_MATVEC_ROWS = 256  # rows per BLAS call: below OpenBLAS's threading threshold, fits L2
+
+
+def _matvec(matrix: np.ndarray, vector: np.ndarray) -> np.ndarray:
+    """(N, D) float32/16 @ (D,) float32 -> (N,) float32, in blocks of `_MATVEC_ROWS` rows.
+
+    Why blocks: one big matvec wakes every OpenBLAS thread, which on a loaded machine cost
+    5-15 ms per call where single-threaded blocks take 0.3-3 ms; float16 blocks are
+    converted into one reused float32 buffer instead of an N x D copy.
+    """
+    out = np.empty(matrix.shape[0], dtype=np.float32)
+    buffer = (
+        None
+        if matrix.dtype == np.float32
+        else np.empty((_MATVEC_ROWS, matrix.shape[1]), np.float32)
+    )
+    for start in range(0, matrix.shape[0], _MATVEC_ROWS):
+        block = matrix[start : start + _MATVEC_ROWS]
+        if buffer is not None:
+            converted = buffer[: len(block)]
+            converted[...] = block
+            block = converted
+        np.matmul(block, vector, out=out[start : start + len(block)])
+    return out
+
+
 # ---- Eq. 1 ------------------------------------------------------------------------------
 def enhance(features: np.ndarray, language: np.ndarray, name: str = "features") -> np.ndarray:
     """Eq. 1 coefficient: features (N, D) float32/16, language (D,) -> scalars (N,) float32.
@@ -260,8 +286,7 @@ def enhance(features: np.ndarray, language: np.ndarray, name: str = "features") 
         raise BadRequestError(f"{name} is empty (no points)")
     language = _language(language, "language feature", features.shape[1])
     with np.errstate(over="ignore", invalid="ignore"):
-        projection = features @ (language / np.float32(language @ language))
-    projection = np.asarray(projection, dtype=np.float32)
+        projection = _matvec(features, language / np.float32(language @ language))
     if not np.all(np.isfinite(projection)):
         bad = int(np.flatnonzero(~np.isfinite(projection))[0])
         raise BadRequestError(f"{name} has NaN, inf or overflowing entries (row {bad})")
