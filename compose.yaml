@@ -58,6 +58,9 @@ services:
     <<: *service
     profiles: [gpu]
     image: lensdff-perception:cuda
+    environment:
+      <<: *environment
+      LENSDFF_DEVICE: cuda  # perception's torch device
     build:
       <<: *build
       target: perception

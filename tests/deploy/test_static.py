@@ -340,6 +340,8 @@ def test_the_gpu_profile_runs_cuda_perception_on_a_gpu(compose: dict[str, Any]) 
     service = gpu[0]
     assert service["build"]["target"] == "perception"
     assert service["build"]["args"]["TORCH_VARIANT"] == "cuda"
+    assert service["environment"]["LENSDFF_DEVICE"] == "cuda"
+    assert service["environment"]["LENSDFF_ZENOH_CONNECT"] == ROUTER_ENDPOINT
     assert compose["services"]["perception"]["build"]["args"]["TORCH_VARIANT"] == "cpu"
     devices = service["deploy"]["resources"]["reservations"]["devices"]
     assert any(d["driver"] == "nvidia" and "gpu" in d["capabilities"] for d in devices)

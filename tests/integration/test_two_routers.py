@@ -1,0 +1,135 @@
+"""A split deployment without Docker: two Zenoh routers on loopback, linked to each other.
+
+Router A ("the GPU host") has perception alone; router B ("the robot host") links to A and
+has distill, planner and evaluator. Each service knows only its own router's endpoint, so
+every request below between the two sides crosses the router link.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import make_stack
+from lensdff.shared import messages as m
+from lensdff.shared.client import Client
+from lensdff.shared.errors import UnavailableError
+from lensdff.shared.keys import SERVICES
+from lensdff.shared.stack import LocalStack, free_port, tail
+
+pytestmark = pytest.mark.slow
+
+GPU_HOST_SERVICES = ("perception",)
+ROBOT_HOST_SERVICES = tuple(s for s in SERVICES if s not in GPU_HOST_SERVICES)
+PING_BYTES = 256 * 1024
+
+
+@dataclass
+class TwoRouters:
+    gpu_host: LocalStack  # router A and perception
+    robot_host: LocalStack  # the services attached to router B (started here, not by it)
+    router_b: subprocess.Popen[bytes]
+
+
+@pytest.fixture
+def two_routers(tmp_path: Path) -> Iterator[TwoRouters]:
+    gpu_host = make_stack(tmp_path / "gpu", services=GPU_HOST_SERVICES)
+    robot_host = LocalStack(
+        run_dir=tmp_path / "robot",
+        port=free_port(),
+        prefix=gpu_host.prefix,
+        services=ROBOT_HOST_SERVICES,
+    )
+    robot_host.run_dir.mkdir(parents=True)
+    router_b_log = robot_host.run_dir / "router-b.log"
+    router_b: subprocess.Popen[bytes] | None = None
+    try:
+        gpu_host.up(timeout_s=120)
+        with open(router_b_log, "ab") as log:
+            router_b = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "lensdff.shared.router",
+                    "--listen",
+                    robot_host.endpoint,
+                    "--connect",
+                    gpu_host.endpoint,
+                ],
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+        robot_host._wait_port(timeout_s=15)
+        for service in ROBOT_HOST_SERVICES:
+            robot_host.start(service)  # clients of router B only
+        robot_host.wait_healthy(timeout_s=120)
+        yield TwoRouters(gpu_host, robot_host, router_b)
+    finally:
+        robot_host.down()
+        if router_b is not None and router_b.poll() is None:
+            os.kill(router_b.pid, signal.SIGTERM)
+            try:
+                router_b.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                os.kill(router_b.pid, signal.SIGKILL)
+                router_b.wait(timeout=5)
+        gpu_host.down()
+        if router_b is not None and router_b.returncode not in (0, None):
+            print(tail(router_b_log))
+
+
+def requests_across_the_link(robot_client: Client, gpu_client: Client) -> None:
+    """Requests that must cross the router link, from each side. The planner's `grasp`
+    request (robot side; it calls perception on the other side) belongs here once the
+    planner serves it (not yet: only health and ping today)."""
+    for client in (robot_client, gpu_client):
+        for service in SERVICES:
+            health = client.request(service, "health", timeout_s=5)
+            assert isinstance(health, m.Health) and health.service == service
+    payload = np.random.default_rng(1).integers(0, 256, PING_BYTES, np.uint8)
+    echo = robot_client.request("perception", "ping", m.PingRequest(payload=payload), timeout_s=10)
+    assert isinstance(echo, m.PingReply) and np.array_equal(echo.payload, payload)
+    reply = gpu_client.request(
+        "evaluator",
+        "scene",
+        m.SceneRequest(seed=3, objects=["soup can"], n_objects=1),
+        timeout_s=60,
+    )
+    assert isinstance(reply, m.SceneReply)
+    assert [item.name for item in reply.scene.objects] == ["soup can"]
+
+
+def test_services_on_two_linked_routers_reach_each_other(two_routers: TwoRouters) -> None:
+    gpu_host, robot_host = two_routers.gpu_host, two_routers.robot_host
+    with robot_host.connect() as robot_client, gpu_host.connect() as gpu_client:
+        # Each side sees the other side's instance ids: one instance per service in all.
+        instances = {
+            service: robot_client.request(service, "health").instance_id for service in SERVICES
+        }
+        assert len(set(instances.values())) == len(SERVICES)
+        requests_across_the_link(robot_client, gpu_client)
+
+
+def test_the_link_is_what_carries_the_requests(tmp_path: Path) -> None:
+    """Without router B's link to A, router B's clients do not see perception."""
+    gpu_host = make_stack(tmp_path / "gpu", services=GPU_HOST_SERVICES)
+    lone_router = make_stack(tmp_path / "robot", services=())
+    lone_router.prefix = gpu_host.prefix
+    try:
+        gpu_host.up(timeout_s=120)
+        lone_router.up(timeout_s=30)  # a router of its own, linked to nothing
+        with lone_router.connect() as client:
+            with pytest.raises(UnavailableError):
+                client.request("perception", "health", timeout_s=3)
+    finally:
+        lone_router.down()
+        gpu_host.down()
