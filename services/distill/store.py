@@ -375,8 +375,25 @@ class DemoStore:
             if not (self.path.exists() and not_writable):
                 raise UnavailableError(f"cannot open demo store {self.path}: {error}") from None
             logger.warning("demo store %s is not writable (%s): opened read-only", self.path, error)
-        # A read-only directory cannot hold WAL's -shm file: read the file as immutable.
         self.read_only = True
+        conn = sqlite3.connect(
+            _uri(self.path, "?mode=ro"),
+            uri=True,
+            timeout=self._busy_timeout_s,
+            isolation_level=None,
+            check_same_thread=False,
+        )
+        try:
+            # Works where WAL's -shm/-wal files exist (e.g. left by a crash): sees the WAL.
+            self._configure(conn)
+            conn.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()
+        except sqlite3.OperationalError:
+            conn.close()
+        else:
+            self._check_meta(conn)
+            return conn
+        # A read-only directory cannot get a new -shm file: read the file as immutable
+        # (nothing can write it there, and without -wal everything is in the main file).
         conn = self._connect(_uri(self.path, "?mode=ro&immutable=1"))
         self._check_meta(conn)
         return conn
@@ -389,9 +406,13 @@ class DemoStore:
             isolation_level=None,  # explicit BEGIN/COMMIT only
             check_same_thread=False,  # guarded by self._lock
         )
+        self._configure(conn)
+        return conn
+
+    @staticmethod
+    def _configure(conn: sqlite3.Connection) -> None:
         conn.execute("PRAGMA foreign_keys = ON")
         conn.execute("PRAGMA trusted_schema = OFF")
-        return conn
 
     @staticmethod
     def _init_meta(conn: sqlite3.Connection) -> None:
@@ -403,6 +424,9 @@ class DemoStore:
             )
             return
         DemoStore._check_meta_rows(rows, "demo store")
+        # A real write: SQLite silently opens a file it cannot write read-only, and this
+        # is how `_open` finds out (the transaction it is in changes nothing else).
+        conn.execute("UPDATE meta SET value = value WHERE key = 'format'")
 
     @staticmethod
     def _check_meta(conn: sqlite3.Connection, what: str = "demo store") -> None:

@@ -257,3 +257,13 @@ def test_retrieve_without_candidates_is_not_found():
         retrieve([], np.ones(2, np.float32))
     with pytest.raises(BadRequestError, match="grasp feature of demo 'x'"):
         retrieve([("x", np.ones(3, np.float32))], np.ones(2, np.float32))
+
+
+def test_enhance_of_a_large_float16_cloud_matches_float64_reference():
+    rng = np.random.default_rng(3)
+    features = rng.normal(size=(1000, 16)).astype(np.float16)  # several 256-row blocks
+    language = rng.normal(size=16).astype(np.float32)
+    projection = features.astype(np.float64) @ language / (language.astype(np.float64) ** 2).sum()
+    np.testing.assert_allclose(
+        enhance(features, language), 1 / (1 + np.exp(-projection)), rtol=1e-5
+    )

@@ -384,10 +384,14 @@ def _read_only_checks(data_dir: str, demo_id: str, results) -> None:
             results.put((verb, error.message))
 
 
-def test_read_only_directory_refuses_writes_clearly_and_stays_readable(tmp_path):
+@pytest.mark.parametrize("writer_still_open", [False, True])
+def test_read_only_directory_refuses_writes_clearly_and_stays_readable(tmp_path, writer_still_open):
+    """Closed store: no -wal/-shm left. Open writer: they exist and hold the new demo."""
     data_dir = tmp_path / "ro"
-    with DemoStore(data_dir) as store:
-        demo_id = store.add(make_record(0)).demo_id
+    store = DemoStore(data_dir)
+    demo_id = store.add(make_record(0)).demo_id
+    if not writer_still_open:
+        store.close()
     data_dir.chmod(0o555)
     (data_dir / DB_FILENAME).chmod(0o444)
     try:
@@ -400,6 +404,7 @@ def test_read_only_directory_refuses_writes_clearly_and_stays_readable(tmp_path)
     finally:
         data_dir.chmod(0o755)
         (data_dir / DB_FILENAME).chmod(0o644)
+        store.close()
     assert got["read_only"] is True
     assert got["list"] == [demo_id]
     assert got["get"] == make_record(0).grasp.tolist()
