@@ -15,6 +15,8 @@ from dataclasses import dataclass, fields
 class TrialProtocol:
     time_step_s: float = 1.0 / 240.0  # MultiGripperGrasp's 240 Hz
     solver_iterations: int = 100
+    # The solver stops early once every constraint's velocity error is below this.
+    solver_residual_threshold_m_s: float = 1e-7
     gravity_m_s2: float = 9.81
     # Closing: position control from the pre-shape to the target joints.
     close_duration_s: float = 1.0
@@ -34,7 +36,8 @@ class TrialProtocol:
 
 @dataclass(frozen=True)
 class EvaluatorConfig:
-    workers: int = 1  # trial worker processes, one PyBullet client each
+    workers: int = 1  # trial worker processes
+    worlds_per_worker: int = 4  # built scenes each worker keeps (one PyBullet client each)
     protocol: TrialProtocol = TrialProtocol()
 
     @classmethod
@@ -47,5 +50,6 @@ class EvaluatorConfig:
                 overrides[item.name] = type(getattr(TrialProtocol(), item.name))(env[name])
         return cls(
             workers=int(env.get("LENSDFF_EVAL_WORKERS", os.cpu_count() or 1)),
+            worlds_per_worker=int(env.get("LENSDFF_EVAL_WORLDS_PER_WORKER", cls.worlds_per_worker)),
             protocol=TrialProtocol(**overrides),
         )

@@ -1,9 +1,10 @@
 """Evaluator service, Zenoh endpoints: PyBullet scenes, rendered views and grasp trials.
 
-Trials and renders run in worker processes, one headless PyBullet client each (spawned,
-never forked: a forked child cannot use the parent's Zenoh session). Every trial rebuilds
-its world from scratch, so a result depends only on its inputs, not on the worker count
-or on which trials ran before.
+Trials and renders run in worker processes (spawned, never forked: a forked child cannot
+use the parent's Zenoh session). Each worker keeps the worlds of the last few scenes it
+simulated (`trials.WorldCache`, one headless PyBullet client per scene) and restores a
+world's saved state before every trial, so a result depends only on its inputs, not on the
+worker count or on which trials ran before.
 """
 
 from __future__ import annotations
@@ -40,18 +41,22 @@ JOINT_LIMIT_TOLERANCE_RAD = 1e-3
 
 
 # ---- worker processes -------------------------------------------------------------------
-def _init_worker() -> None:
-    import pybullet  # noqa: F401  (import once per worker, not per trial)
+_WORLDS = None  # this worker's trials.WorldCache, made by _init_worker
+
+
+def _init_worker(worlds_per_worker: int) -> None:
+    from lensdff.evaluator.trials import WorldCache
+
+    global _WORLDS
+    _WORLDS = WorldCache(worlds_per_worker)
 
 
 def _trial(scene: Scene, target: str, grasp: Grasp, protocol: TrialProtocol) -> GraspResult:
     from lensdff.evaluator.trials import run_trial
-    from lensdff.shared.sim.scene import direct_client
 
-    # A fresh client per trial: resetSimulation alone leaves state behind that changes
-    # later trials, and results must not depend on what a worker ran before.
-    with direct_client() as client_id:
-        return run_trial(scene, target, grasp, protocol, client_id)
+    if _WORLDS is None:
+        raise RuntimeError("trial worker started without _init_worker")
+    return run_trial(scene, target, grasp, protocol, _WORLDS)
 
 
 def _observe(request: ObserveRequest) -> list[Observation]:
@@ -116,6 +121,7 @@ class EvaluatorService(Service):
             max_workers=self.config.workers,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_init_worker,
+            initargs=(self.config.worlds_per_worker,),
         )
 
     def backends(self) -> dict[str, str]:

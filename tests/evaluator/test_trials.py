@@ -5,12 +5,11 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import numpy as np
-import pybullet
 import pytest
 from grasps import can_wrap
 from lensdff.evaluator.config import EvaluatorConfig, TrialProtocol
 from lensdff.evaluator.service import check_grasps, check_target
-from lensdff.evaluator.trials import run_trial
+from lensdff.evaluator.trials import WorldCache, run_trial
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.messages import Scene
 from lensdff.shared.sim.scene import make_scene
@@ -24,37 +23,63 @@ def can_scene() -> Scene:
 
 
 @pytest.fixture(scope="module")
-def client() -> Iterator[int]:
-    client_id = pybullet.connect(pybullet.DIRECT)
-    yield client_id
-    pybullet.disconnect(physicsClientId=client_id)
+def worlds() -> Iterator[WorldCache]:
+    cache = WorldCache(max_worlds=2)
+    yield cache
+    cache.close()
 
 
-def test_known_good_wrap_holds_three_seconds(can_scene: Scene, client: int) -> None:
-    result = run_trial(can_scene, "soup can", can_wrap(can_scene), PROTOCOL, client)
+def test_known_good_wrap_holds_three_seconds(can_scene: Scene, worlds: WorldCache) -> None:
+    result = run_trial(can_scene, "soup can", can_wrap(can_scene), PROTOCOL, worlds)
     assert result.held_s == pytest.approx(PROTOCOL.hold_duration_s)
     assert all(result.held_over_s.values())
     assert result.contacts_at_gravity >= PROTOCOL.contact_threshold
     assert not result.pregrasp_penetration
 
 
-def test_same_wrap_ten_centimetres_away_scores_zero(can_scene: Scene, client: int) -> None:
+def test_same_wrap_ten_centimetres_away_scores_zero(can_scene: Scene, worlds: WorldCache) -> None:
     grasp = can_wrap(can_scene, offset_world=np.array([-0.10, 0.0, 0.0]))
-    result = run_trial(can_scene, "soup can", grasp, PROTOCOL, client)
+    result = run_trial(can_scene, "soup can", grasp, PROTOCOL, worlds)
     assert result.held_s == 0.0
     assert not any(result.held_over_s.values())
     assert result.contacts_at_gravity == 0
 
 
-def test_grasp_inside_the_table_is_flagged(can_scene: Scene, client: int) -> None:
+def test_grasp_inside_the_table_is_flagged(can_scene: Scene, worlds: WorldCache) -> None:
     grasp = can_wrap(can_scene, offset_world=np.array([0.0, 0.0, -0.08]))
-    assert run_trial(can_scene, "soup can", grasp, PROTOCOL, client).pregrasp_penetration
+    assert run_trial(can_scene, "soup can", grasp, PROTOCOL, worlds).pregrasp_penetration
 
 
-def test_trials_are_deterministic(can_scene: Scene, client: int) -> None:
+def test_a_trial_does_not_depend_on_the_trials_before_it(can_scene: Scene) -> None:
+    """Same (scene, grasp) in a fresh cache, after other grasps, and after another scene's
+    world pushed this one out of the cache: the same result, to the last bit."""
     grasp = can_wrap(can_scene, offset_world=np.array([0.0, 0.004, 0.0]))
-    first = run_trial(can_scene, "soup can", grasp, PROTOCOL, client)
-    assert run_trial(can_scene, "soup can", grasp, PROTOCOL, client) == first
+    others = [can_wrap(can_scene), can_wrap(can_scene, offset_world=np.array([0.0, 0.0, 0.02]))]
+    other_scene = make_scene(5, ["mug"], n_objects=1)
+    fresh = WorldCache(max_worlds=1)
+    try:
+        first = run_trial(can_scene, "soup can", grasp, PROTOCOL, fresh)
+        for other in others:
+            run_trial(can_scene, "soup can", other, PROTOCOL, fresh)
+        assert run_trial(can_scene, "soup can", grasp, PROTOCOL, fresh) == first
+        run_trial(other_scene, "mug", others[0], PROTOCOL, fresh)  # evicts the can's world
+        assert len(fresh) == 1
+        assert run_trial(can_scene, "soup can", grasp, PROTOCOL, fresh) == first
+    finally:
+        fresh.close()
+
+
+def test_worlds_are_cached_per_scene(can_scene: Scene) -> None:
+    cache = WorldCache(max_worlds=2)
+    try:
+        assert cache.get(can_scene) is cache.get(can_scene)
+        T_moved = can_scene.objects[0].T_world_object.copy()
+        T_moved[0, 3] += 0.01
+        can = can_scene.objects[0].model_copy(update={"T_world_object": T_moved})
+        moved = can_scene.model_copy(update={"objects": [can]})
+        assert cache.get(moved) is not cache.get(can_scene) and len(cache) == 2
+    finally:
+        cache.close()
 
 
 def test_joints_out_of_limits_and_unknown_targets_are_bad_requests(can_scene: Scene) -> None:
@@ -72,4 +97,5 @@ def test_protocol_constants_come_from_one_config() -> None:
         {"LENSDFF_EVAL_WORKERS": "2", "LENSDFF_EVAL_HOLD_DURATION_S": "2.5"}
     )
     assert config.workers == 2 and config.protocol.hold_duration_s == 2.5
+    assert config.worlds_per_worker == EvaluatorConfig().worlds_per_worker
     assert config.protocol.time_step_s == pytest.approx(1 / 240)
