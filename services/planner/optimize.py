@@ -1,0 +1,531 @@
+"""Primitive-based grasp optimisation (paper Sec. III-D, "Primitive-based Grasp Optimization").
+
+The reduced grasp g_p of each initial grasp, palm rotation (6D, Zhou et al.) + palm
+translation + the primitive's command c (joints = clamp(offset + M c)), is optimised, all
+initial grasps together as one batch, to minimise
+
+    E = E_feat + lambda_norm * E_norm [+ collision_weight * E_coll]
+
+- E_feat: the squared difference between the demo grasp's features on the demo field and
+  the candidate's features on the test field, averaged over the hand points. With
+  rank-one fields (features a_j u_d and b_j u_t) it is evaluated on scalars only:
+  mean_j (a_j^2 |u_d|^2 + b_j^2 |u_t|^2 - 2 a_j b_j <u_d, u_t>); if either field has only
+  raw features, on the D-dimensional features.
+- E_norm: 1 - cos of the angle between the palm's x-axis and its initial (normal-based)
+  direction: the paper's "normal restriction".
+- E_coll (ours, off by default, `use_collision`): hand points below the table plane and
+  within `collision_margin_m` of other scene points, squared depth in units of
+  `collision_scale_m`, averaged over the hand points.
+
+Adam on all parameters; after each step the command is projected back into [0, 1] (so the
+joints stay within the primitive's range, itself within the hand's limits). Neighbours
+are searched every `refresh_every` iterations (`lensdff.shared.grasping.features`).
+
+Each result's target joints are the optimised joints pushed `contact_push_rad` further
+in the primitive's closing direction (clipped to the hand's limits), as the paper's
+impedance controller presses past the contact; its pre-shape is the primitive's open
+shape (c = 0). Results are ranked by final energy.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from lensdff.shared.errors import BadRequestError
+from lensdff.shared.grasping.features import (
+    FeatureConfig,
+    Field,
+    FieldReader,
+    neighbour_planes,
+    weighted_scalars_planes,
+)
+from lensdff.shared.grasping.sampler import (
+    SampledGrasps,
+    SamplerConfig,
+    check_primitive,
+    sample_grasps,
+)
+from lensdff.shared.hand.grasp import matrix_from_rotation_6d, rotation_6d_from_matrix
+from lensdff.shared.hand.model import hand_model
+from lensdff.shared.hand.params import (
+    DOF_PER_FINGER,
+    FINGER_LINK_SUFFIXES,
+    JOINT_LOWER_RAD,
+    JOINT_UPPER_RAD,
+)
+from lensdff.shared.hand.primitives import joints_from_command, primitive_mapping
+from lensdff.shared.hand.structure import PALM_ORIGIN_BASE_M
+from lensdff.shared.hand.surface import pose_points
+from lensdff.shared.messages import Grasp
+from scipy.spatial import cKDTree
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Optimiser settings; paper defaults where the paper gives them."""
+
+    n_init: int = 10  # initial grasps, optimised together (paper)
+    iterations: int = 300  # (paper)
+    lr: float = 1e-2  # Adam learning rate (paper)
+    lambda_norm: float = 1e-2  # weight of E_norm (paper)
+    # The optimiser's translation variable is t / translation_scale_m, so one Adam step of
+    # size lr moves the palm about lr * translation_scale_m metres (1 mm by default).
+    translation_scale_m: float = 0.1
+    hand_points: int = 512  # hand-surface points sampled (`lensdff.shared.hand.surface`)
+    # Read features only where the hand can touch an object: the fingers and the palm's
+    # inner face (with the thumb mount), not the back and sides of the palm plate
+    # (275 of the 512 default points).
+    inner_side_only: bool = True
+    torch_threads: int | None = 1  # intra-op threads while optimising (small tensors)
+    fk_table_steps: int | None = 256  # finger points from an FK table (None: FK each step)
+    features: FeatureConfig = field(default_factory=FeatureConfig)  # k, refresh_every, ...
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    use_collision: bool = False  # table / scene-point penalty (ours, not the paper's)
+    collision_weight: float = 1.0
+    collision_margin_m: float = 0.01  # hand points closer than this to scene points
+    collision_scale_m: float = 0.01  # depth unit of E_coll
+    contact_push_rad: float = 0.3  # target joints past the optimised ones (impedance)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.n_init < 1 or self.iterations < 0 or self.hand_points < 1:
+            raise BadRequestError(
+                "n_init and hand_points must be at least 1 and iterations at least 0"
+            )
+        if self.lr <= 0 or self.lambda_norm < 0 or self.translation_scale_m <= 0:
+            raise BadRequestError("lr and translation_scale_m must be positive, lambda_norm >= 0")
+
+
+@dataclass(frozen=True)
+class DemoGrasp:
+    """The demonstrated grasp on the demo field (world frame of the demo cloud)."""
+
+    T_world_palm: np.ndarray  # (4, 4)
+    joints: np.ndarray  # (15,) rad
+    primitive: str
+    demo_id: str | None = None
+
+    def __post_init__(self) -> None:
+        T = np.asarray(self.T_world_palm, dtype=np.float64)
+        joints = np.asarray(self.joints, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise BadRequestError(f"demo T_world_palm must be a finite (4, 4), got {T.shape}")
+        if joints.shape != (15,) or not np.all(np.isfinite(joints)):
+            raise BadRequestError(f"demo joints must be finite (15,), got {joints.shape}")
+        check_primitive(self.primitive)
+        object.__setattr__(self, "T_world_palm", T)
+        object.__setattr__(self, "joints", joints)
+
+
+@dataclass(frozen=True)
+class PlannedGrasp:
+    """One ranked grasp. Energies are None for sampler-only grasps."""
+
+    primitive: str
+    T_world_palm: np.ndarray  # (4, 4) float64, palm grasp frame in world
+    joints_pre: np.ndarray  # (15,) rad, the pre-shape the hand opens to first
+    joints: np.ndarray  # (15,) rad, the optimised (contact) joints
+    joints_target: np.ndarray  # (15,) rad, closing target: `joints` pushed past contact
+    command: np.ndarray  # (k,) the primitive command of `joints`
+    energy: float | None = None
+    e_feat: float | None = None
+    e_norm: float | None = None
+    e_collision: float | None = None
+    demo_id: str | None = None
+
+    def to_message(self) -> Grasp:
+        return Grasp(
+            primitive=self.primitive,
+            T_world_palm=self.T_world_palm,
+            joints_pre_rad=self.joints_pre,
+            joints_target_rad=self.joints_target,
+            energy=self.energy,
+            demo_id=self.demo_id,
+        )
+
+
+def pushed_target(primitive: str, joints: np.ndarray, push_rad: float) -> np.ndarray:
+    """joints (..., 15) -> the closing target (..., 15): each joint a command moves goes
+    `push_rad` further in its closing direction, clipped to the hand's limits."""
+    closing = np.sign(primitive_mapping(primitive).mapping.sum(axis=1))
+    return np.clip(joints + push_rad * closing, JOINT_LOWER_RAD, JOINT_UPPER_RAD)
+
+
+# ---- energies ---------------------------------------------------------------------------
+def rank_one_energy(
+    demo_scalars: torch.Tensor,
+    test_scalars: torch.Tensor,
+    demo_direction: torch.Tensor,
+    test_direction: torch.Tensor,
+) -> torch.Tensor:
+    """a (M,) demo scalars, b (B, M) test scalars, u_d, u_t (D,) -> E_feat (B,):
+    mean_j |a_j u_d - b_j u_t|^2 expanded on scalars."""
+    dd = demo_direction.dot(demo_direction)
+    tt = test_direction.dot(test_direction)
+    dt = demo_direction.dot(test_direction)
+    a = demo_scalars[None]
+    return (a.square() * dd + test_scalars.square() * tt - 2.0 * dt * a * test_scalars).mean(-1)
+
+
+def dense_energy(demo_features: torch.Tensor, test_features: torch.Tensor) -> torch.Tensor:
+    """demo (M, D), test (B, M, D) -> E_feat (B,) = mean_j |f_d,j - f_t,j|^2."""
+    return (test_features - demo_features[None]).square().sum(-1).mean(-1)
+
+
+def _check_inputs(demo_field: Field, test_field: Field, demo: DemoGrasp, primitive: str) -> None:
+    check_primitive(primitive)
+    for name, value in (("demo_field", demo_field), ("test_field", test_field)):
+        if not isinstance(value, Field):
+            raise BadRequestError(f"{name} must be a Field, got {type(value).__name__}")
+    if not isinstance(demo, DemoGrasp):
+        raise BadRequestError(f"demo_grasp must be a DemoGrasp, got {type(demo).__name__}")
+    if demo_field.dim != test_field.dim:
+        raise BadRequestError(
+            f"the demo field's features have D={demo_field.dim} but the test field's "
+            f"D={test_field.dim}; both must come from the same feature model"
+        )
+    if demo.primitive != primitive:
+        raise BadRequestError(
+            f"the demo grasp is a {demo.primitive!r} grasp but {primitive!r} was asked for"
+        )
+
+
+class HandPoints:
+    """The hand-surface points the energy reads features at, as a differentiable function
+    of the palm pose and the primitive command.
+
+    Every finger is driven by one command of the primitive (or held), so a finger point's
+    position in the hand base frame depends on one scalar c in [0, 1]. With
+    `fk_table_steps` set, those positions are tabulated by the forward kinematics at
+    c = 0, 1/S, ..., 1 once and read by linear interpolation (exact at the grid, a few
+    micrometres between; the gradient is the table's slope): a handful of tensor ops per
+    iteration instead of the whole FK chain. With None, the FK runs at every call.
+    """
+
+    def __init__(self, config: PlannerConfig, primitive: str):
+        self.primitive = primitive
+        self.model = hand_model(config.hand_points)
+        points_link = self.model.points_link
+        link_index = self.model.link_index
+        keep = torch.ones(len(link_index), dtype=torch.bool)
+        if config.inner_side_only:
+            inner_face_x = float(PALM_ORIGIN_BASE_M[0]) - 1e-3
+            keep = (link_index != 0) | (points_link[:, 0] >= inner_face_x)
+        palm = keep & (link_index == 0)
+        finger = keep & (link_index != 0)
+        self.palm_points_base = points_link[palm]  # (P, 3), palm link frame = base frame
+        self.finger_points_link = points_link[finger]  # (F, 3) in their links' frames
+        self.finger_link_index = link_index[finger]  # (F,)
+        self.steps = config.fk_table_steps
+        if self.steps is not None:
+            self._build_table(self.steps)
+
+    def _build_table(self, steps: int) -> None:
+        mapping = primitive_mapping(self.primitive)
+        grid = torch.linspace(0.0, 1.0, steps + 1)
+        command = grid[:, None].expand(-1, mapping.command_dim)
+        with torch.no_grad():
+            table = self._fingers_fk(joints_from_command(self.primitive, command.contiguous()))
+        self.table = table.reshape(-1, 3)  # ((S + 1) * F, 3) base frame
+        # Which command moves each finger point (held fingers: any, their rows are constant).
+        finger_of_link = (self.finger_link_index - 1) // len(FINGER_LINK_SUFFIXES)
+        column = np.zeros(len(finger_of_link), dtype=np.int64)
+        for point, finger in enumerate(finger_of_link.tolist()):
+            rows = slice(finger * DOF_PER_FINGER, (finger + 1) * DOF_PER_FINGER)
+            driven = np.flatnonzero(np.any(mapping.mapping[rows] != 0.0, axis=0))
+            column[point] = int(driven[0]) if len(driven) else 0
+        self.column = torch.from_numpy(column)
+        self.point_offset = torch.arange(len(column))
+
+    def _fingers_fk(self, joints: torch.Tensor) -> torch.Tensor:
+        rotation, position = self.model.kinematics.rotations_positions(joints)
+        return pose_points(rotation, position, self.finger_points_link, self.finger_link_index)
+
+    def _fingers_table(self, command: torch.Tensor) -> torch.Tensor:
+        """command (B, k) -> finger points (B, F, 3) base frame, interpolated."""
+        scaled = command.clamp(0.0, 1.0).index_select(1, self.column) * self.steps  # (B, F)
+        lower = scaled.detach().floor().clamp(0, self.steps - 1)
+        fraction = (scaled - lower)[..., None]
+        row = lower.long() * len(self.column) + self.point_offset
+        below = self.table.index_select(0, row.reshape(-1)).reshape(*row.shape, 3)
+        above = self.table.index_select(0, (row + len(self.column)).reshape(-1))
+        return below + fraction * (above.reshape(*row.shape, 3) - below)
+
+    @property
+    def num_points(self) -> int:
+        return int(len(self.palm_points_base) + len(self.finger_points_link))
+
+    def world_fk(self, joints: torch.Tensor, T_world_palm: torch.Tensor) -> torch.Tensor:
+        """Any joints (B, 15), T_world_palm (B, 4, 4) -> points_world (B, M, 3) by FK."""
+        return self._to_world(self._fingers_fk(joints), T_world_palm)
+
+    def _to_world(self, fingers_base: torch.Tensor, T_world_palm: torch.Tensor) -> torch.Tensor:
+        points_base = torch.cat(
+            [self.palm_points_base.expand(len(fingers_base), -1, -1), fingers_base], dim=1
+        )
+        T_world_base = self.model.base_in_world(T_world_palm)
+        return points_base @ T_world_base[:, :3, :3].transpose(1, 2) + T_world_base[:, None, :3, 3]
+
+    def world(
+        self, command: torch.Tensor, joints: torch.Tensor, T_world_palm: torch.Tensor
+    ) -> torch.Tensor:
+        """command (B, k), its joints (B, 15), T_world_palm (B, 4, 4) -> points_world
+        (B, M, 3), palm points first."""
+        fingers = self._fingers_fk(joints) if self.steps is None else self._fingers_table(command)
+        return self._to_world(fingers, T_world_palm)
+
+
+class _Problem:
+    """The batch of reduced grasps and everything the energy needs, as tensors."""
+
+    def __init__(
+        self,
+        demo_field: Field,
+        demo: DemoGrasp,
+        test_field: Field,
+        primitive: str,
+        initial: SampledGrasps,
+        config: PlannerConfig,
+        table_z: float | None,
+        scene_points: np.ndarray | None,
+    ):
+        self.config = config
+        self.primitive = primitive
+        self.hand = HandPoints(config, primitive)
+        self.test = FieldReader(test_field, config.features)
+        self.rank_one = demo_field.rank_one and test_field.rank_one
+        demo_reader = FieldReader(demo_field, config.features)
+        with torch.no_grad():
+            # The demo's own joints, not a command's: exact FK.
+            demo_points = self.hand.world_fk(
+                torch.as_tensor(demo.joints[None], dtype=torch.float32),
+                torch.as_tensor(demo.T_world_palm[None], dtype=torch.float32),
+            )
+            if self.rank_one:
+                self.demo_scalars = demo_reader.scalars(demo_points)[0]  # a (M,)
+                self.demo_direction = torch.as_tensor(demo_field.direction)
+                self.test_direction = torch.as_tensor(test_field.direction)
+            else:
+                self.demo_features = demo_reader.features(demo_points)[0]  # (M, D)
+
+        T0 = torch.as_tensor(initial.T_world_palm, dtype=torch.float32)
+        self.initial_x = T0[:, :3, 0].clone()  # (B, 3) the normal-based palm x
+        scale = config.translation_scale_m
+        self.translation = (T0[:, :3, 3] / scale).clone().requires_grad_(True)
+        self.rotation_6d = rotation_6d_from_matrix(T0[:, :3, :3]).clone().requires_grad_(True)
+        self.command = (
+            torch.as_tensor(initial.command, dtype=torch.float32).clone().requires_grad_(True)
+        )
+        self.table_z = table_z
+        self.scene_tree = None
+        if scene_points is not None and len(scene_points) > 0:
+            self.scene_points_t = torch.as_tensor(np.asarray(scene_points, dtype=np.float32))
+            self.scene_tree = cKDTree(np.asarray(scene_points, dtype=np.float64))
+        self.index: torch.Tensor | None = None
+
+    def parameters(self) -> list[torch.Tensor]:
+        return [self.translation, self.rotation_6d, self.command]
+
+    def pose(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> joints (B, 15), T_world_palm (B, 4, 4)."""
+        rotation = matrix_from_rotation_6d(self.rotation_6d)
+        translation = self.translation * self.config.translation_scale_m
+        top = torch.cat([rotation, translation[..., None]], dim=-1)
+        bottom = torch.tensor([0.0, 0.0, 0.0, 1.0]).expand(len(top), 1, 4)
+        return joints_from_command(self.primitive, self.command), torch.cat([top, bottom], 1)
+
+    def refresh(self, points_world: torch.Tensor) -> None:
+        """Search neighbours for the current hand points (B, M, 3); cache what they give."""
+        self.index = self.test.neighbours(points_world)
+        self.neighbour_points = self.test.gather_points(self.index)
+        if self.rank_one:
+            self.neighbour_scalars = self.test.gather_scalars(self.index)
+            self.neighbour_planes = neighbour_planes(self.neighbour_points)
+        if self.scene_tree is not None:
+            flat = points_world.detach().reshape(-1, 3).numpy()
+            _, nearest = self.scene_tree.query(flat, k=1)
+            self.scene_nearest = self.scene_points_t[torch.from_numpy(np.asarray(nearest))]
+            self.scene_nearest = self.scene_nearest.reshape(points_world.shape)
+
+    def energies(self, refresh: bool) -> dict[str, torch.Tensor]:
+        """Per-grasp energies (B,) each: e_feat, e_norm, e_collision, energy."""
+        joints, T_world_palm = self.pose()
+        points = self.hand.world(self.command, joints, T_world_palm)  # (B, M, 3)
+        if refresh or self.index is None:
+            self.refresh(points)
+        if self.rank_one:
+            test_scalars = weighted_scalars_planes(
+                points, self.neighbour_planes, self.neighbour_scalars, self.config.features
+            )
+            e_feat = rank_one_energy(
+                self.demo_scalars, test_scalars, self.demo_direction, self.test_direction
+            )
+        else:
+            weights = self.test.weights(points, self.neighbour_points)
+            features = self.test.feature_values.index_select(0, self.index.reshape(-1))
+            features = features.reshape(*self.index.shape, -1)
+            e_feat = dense_energy(self.demo_features, (weights[..., None] * features).sum(-2))
+        e_norm = 1.0 - (T_world_palm[:, :3, 0] * self.initial_x).sum(-1)
+        energy = e_feat + self.config.lambda_norm * e_norm
+        e_collision = torch.zeros_like(e_feat)
+        if self.config.use_collision:
+            e_collision = self.collision(points)
+            energy = energy + self.config.collision_weight * e_collision
+        return {"energy": energy, "e_feat": e_feat, "e_norm": e_norm, "e_collision": e_collision}
+
+    def collision(self, points_world: torch.Tensor) -> torch.Tensor:
+        """(B, M, 3) hand points -> (B,) mean squared depth (units of collision_scale_m)."""
+        depth = torch.zeros(points_world.shape[:-1])
+        if self.table_z is not None:
+            depth = depth + torch.relu(self.table_z - points_world[..., 2])
+        if self.scene_tree is not None:
+            distance = (points_world - self.scene_nearest).norm(dim=-1)
+            depth = depth + torch.relu(self.config.collision_margin_m - distance)
+        return (depth / self.config.collision_scale_m).square().mean(-1)
+
+    def project(self) -> None:
+        with torch.no_grad():
+            self.command.clamp_(0.0, 1.0)
+
+
+def optimize(
+    demo_field: Field,
+    demo_grasp: DemoGrasp,
+    test_field: Field,
+    primitive: str,
+    config: PlannerConfig = PlannerConfig(),
+    table_z: float | None = None,
+    scene_points: np.ndarray | None = None,
+    initial: SampledGrasps | None = None,
+) -> list[PlannedGrasp]:
+    """Optimise `config.n_init` normal-based initial grasps on the test field toward the
+    demo grasp's features; returns them ranked by final energy, lowest first.
+
+    demo_field, test_field: `Field`s of the same feature dimension (rank-one form for the
+    scalar path); table_z: world z of the table top (world z up) for the sampler's check
+    and the collision penalty; scene_points: (S, 3) world points of *other* objects, for the
+    collision penalty; initial: grasps to start from instead of sampling (for tests and
+    comparisons). BadRequestError for mismatched fields, an unknown primitive or a demo
+    grasp of another primitive.
+    """
+    _check_inputs(demo_field, test_field, demo_grasp, primitive)
+    if initial is None:
+        initial = sample_grasps(
+            test_field.points,
+            test_field.normals,
+            primitive,
+            config.n_init,
+            rng=config.seed,
+            config=config.sampler,
+            table_z=table_z,
+        )
+    elif initial.primitive != primitive:
+        raise BadRequestError(f"initial grasps are {initial.primitive!r}, not {primitive!r}")
+    threads = torch.get_num_threads()
+    if config.torch_threads is not None:
+        torch.set_num_threads(config.torch_threads)
+    try:
+        problem = _Problem(
+            demo_field, demo_grasp, test_field, primitive, initial, config, table_z, scene_points
+        )
+        return _run(problem, config, demo_grasp.demo_id)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(problem: _Problem, config: PlannerConfig, demo_id: str | None) -> list[PlannedGrasp]:
+    optimiser = torch.optim.Adam(problem.parameters(), lr=config.lr)
+    refresh_every = config.features.refresh_every
+    for iteration in range(config.iterations):
+        energy = problem.energies(refresh=iteration % refresh_every == 0)["energy"]
+        optimiser.zero_grad(set_to_none=True)
+        energy.sum().backward()
+        optimiser.step()
+        problem.project()
+    with torch.no_grad():
+        final = problem.energies(refresh=True)
+        joints, T_world_palm = problem.pose()
+    logger.debug("optimised %d grasps: energies %s", len(joints), final["energy"].tolist())
+    return _ranked(problem, joints.numpy(), T_world_palm.numpy(), final, demo_id)
+
+
+def _ranked(
+    problem: _Problem,
+    joints: np.ndarray,
+    T_world_palm: np.ndarray,
+    energies: dict[str, torch.Tensor],
+    demo_id: str | None,
+) -> list[PlannedGrasp]:
+    primitive = problem.primitive
+    pre = primitive_mapping(primitive).open_joints
+    command = problem.command.detach().numpy().astype(np.float64)
+    values = {name: tensor.numpy().astype(np.float64) for name, tensor in energies.items()}
+    order = np.argsort(values["energy"], kind="stable")
+    return [
+        PlannedGrasp(
+            primitive=primitive,
+            T_world_palm=_rigid(T_world_palm[i]),
+            joints_pre=pre.copy(),
+            joints=joints[i].astype(np.float64),
+            joints_target=pushed_target(
+                primitive, joints[i].astype(np.float64), problem.config.contact_push_rad
+            ),
+            command=command[i],
+            energy=float(values["energy"][i]),
+            e_feat=float(values["e_feat"][i]),
+            e_norm=float(values["e_norm"][i]),
+            e_collision=float(values["e_collision"][i]),
+            demo_id=demo_id,
+        )
+        for i in order
+    ]
+
+
+def _rigid(T: np.ndarray) -> np.ndarray:
+    """(4, 4) float32 pose -> float64 with its rotation re-orthonormalised (float drift)."""
+    T = np.asarray(T, dtype=np.float64).copy()
+    u, _, vt = np.linalg.svd(T[:3, :3])
+    T[:3, :3] = u @ vt
+    T[3] = [0.0, 0.0, 0.0, 1.0]
+    return T
+
+
+def sample_only(
+    test_field: Field,
+    primitive: str,
+    config: PlannerConfig = PlannerConfig(),
+    table_z: float | None = None,
+) -> list[PlannedGrasp]:
+    """The paper's "grasp sampler" baseline: `config.n_init` normal-based grasps, not
+    optimised. Target joints: the primitive's closed shape pushed past by
+    `contact_push_rad` (the sampler knows no contact); pre-shape: the sampled joints."""
+    if not isinstance(test_field, Field):
+        raise BadRequestError(f"test_field must be a Field, got {type(test_field).__name__}")
+    check_primitive(primitive)
+    grasps = sample_grasps(
+        test_field.points,
+        test_field.normals,
+        primitive,
+        config.n_init,
+        rng=config.seed,
+        config=config.sampler,
+        table_z=table_z,
+    )
+    closed = primitive_mapping(primitive).closed_joints
+    target = pushed_target(primitive, closed, config.contact_push_rad)
+    return [
+        PlannedGrasp(
+            primitive=primitive,
+            T_world_palm=grasps.T_world_palm[i].copy(),
+            joints_pre=grasps.joints[i].copy(),
+            joints=grasps.joints[i].copy(),
+            joints_target=target.copy(),
+            command=grasps.command[i].copy(),
+        )
+        for i in range(len(grasps))
+    ]

@@ -1,0 +1,282 @@
+"""Primitive-based grasp optimisation: energy, limits, recovery of a known grasp, errors,
+and (slow) optimised grasps holding a simulated can in PyBullet."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pybullet
+import pytest
+import torch
+import trimesh
+from lensdff.evaluator.config import TrialProtocol
+from lensdff.evaluator.trials import run_trial
+from lensdff.planner.optimize import (
+    DemoGrasp,
+    HandPoints,
+    PlannerConfig,
+    _Problem,
+    optimize,
+    pushed_target,
+    sample_only,
+)
+from lensdff.shared.errors import BadRequestError
+from lensdff.shared.grasping.features import FeatureConfig, Field
+from lensdff.shared.grasping.sampler import SampledGrasps, sample_grasps
+from lensdff.shared.hand import primitive_mapping
+from lensdff.shared.hand.params import JOINT_LOWER_RAD, JOINT_UPPER_RAD
+from lensdff.shared.hand.primitives import command_from_joints_np, joints_from_command_np
+from lensdff.shared.sim.objects import default_library
+from lensdff.shared.sim.scene import make_scene
+from test_sampler import can_cloud
+
+D = 32
+FAST = PlannerConfig(iterations=60, n_init=4)
+
+
+def height_field(points: np.ndarray, normals: np.ndarray, seed: int = 0) -> Field:
+    """A rank-one field whose scalar grows with height (synthetic, no perception model)."""
+    direction = np.random.default_rng(seed).normal(size=D).astype(np.float32)
+    direction /= np.linalg.norm(direction)
+    scalars = (0.2 + 8.0 * (points[:, 2] - points[:, 2].min())).astype(np.float32)
+    return Field(points, normals, scalars=scalars, direction=direction)
+
+
+def wrap_demo(centre: np.ndarray) -> DemoGrasp:
+    """The known-good can wrap of tests/grasps.py around a can axis through `centre`."""
+    x, y = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, -1.0])
+    z = np.cross(x, y)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], axis=1)
+    T[:3, 3] = centre - 0.036 * x - 0.055 * z
+    joints = np.zeros(15)
+    joints[0:3] = 0.25, 1.4, 1.1
+    for finger in range(1, 5):
+        joints[3 * finger + 1 : 3 * finger + 3] = 1.3, 1.0
+    return DemoGrasp(T, joints, "cylindrical", demo_id="can-wrap")
+
+
+def perturbed(demo: DemoGrasp, count: int, seed: int) -> SampledGrasps:
+    """`count` copies of the demo grasp moved by 2 cm and turned by 8 deg, commands 0.2."""
+    rng = np.random.default_rng(seed)
+    T = np.tile(demo.T_world_palm, (count, 1, 1))
+    shift = rng.normal(size=(count, 3))
+    T[:, :3, 3] += 0.02 * shift / np.linalg.norm(shift, axis=1, keepdims=True)
+    from scipy.spatial.transform import Rotation
+
+    axis = rng.normal(size=(count, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    T[:, :3, :3] = Rotation.from_rotvec(np.deg2rad(8.0) * axis).as_matrix() @ T[:, :3, :3]
+    command = np.full((count, 2), 0.2)
+    return SampledGrasps(
+        primitive="cylindrical",
+        T_world_palm=T,
+        joints=joints_from_command_np("cylindrical", command),
+        command=command,
+        surface_point=T[:, :3, 3],
+        approach_world=T[:, :3, 0],
+        back_side=np.zeros(count, dtype=bool),
+    )
+
+
+@pytest.fixture(scope="module")
+def can() -> tuple[Field, DemoGrasp]:
+    points, normals = can_cloud(3000)
+    return height_field(points, normals), wrap_demo(np.array([0.0, 0.0, 0.05]))
+
+
+def test_fk_table_matches_the_forward_kinematics() -> None:
+    for primitive in ("cylindrical", "pinch"):
+        table = HandPoints(PlannerConfig(), primitive)
+        exact = HandPoints(PlannerConfig(fk_table_steps=None), primitive)
+        k = primitive_mapping(primitive).command_dim
+        command = torch.rand(6, k, generator=torch.Generator().manual_seed(0))
+        joints = torch.as_tensor(joints_from_command_np(primitive, command.numpy()))
+        joints = joints.float()
+        T = torch.eye(4).expand(6, 4, 4)
+        difference = table.world(command, joints, T) - exact.world(command, joints, T)
+        assert difference.abs().max() < 1e-4  # 0.1 mm
+        assert table.num_points == 275
+
+
+def test_energy_decreases_and_joints_stay_within_limits(can) -> None:
+    field, demo = can
+    config = dataclasses.replace(FAST, iterations=0)
+    initial = perturbed(demo, 4, seed=1)
+    before = optimize(field, demo, field, "cylindrical", config, initial=initial)
+    after = optimize(field, demo, field, "cylindrical", FAST, initial=initial)
+    assert np.median([g.energy for g in after]) < 0.5 * np.median([g.energy for g in before])
+    mapping = primitive_mapping("cylindrical")
+    for grasp in after:
+        assert np.all(grasp.joints >= mapping.lower - 1e-6)
+        assert np.all(grasp.joints <= mapping.upper + 1e-6)
+        assert np.all(grasp.joints_target >= JOINT_LOWER_RAD - 1e-9)
+        assert np.all(grasp.joints_target <= JOINT_UPPER_RAD + 1e-9)
+        assert np.all((grasp.command >= 0.0) & (grasp.command <= 1.0))
+        np.testing.assert_allclose(grasp.joints_pre, mapping.open_joints)
+        R = grasp.T_world_palm[:3, :3]
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+        assert grasp.energy == pytest.approx(grasp.e_feat + FAST.lambda_norm * grasp.e_norm)
+        assert grasp.demo_id == "can-wrap"
+    energies = [grasp.energy for grasp in after]
+    assert energies == sorted(energies)
+
+
+def _radius_height(T_world_palm: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) -> (..., 2): the palm origin's distance from the can axis, its height.
+    The can and its height field are symmetric about the axis, so these are what the
+    features can pin down."""
+    position = T_world_palm[..., :3, 3]
+    return np.stack([np.hypot(position[..., 0], position[..., 1]), position[..., 2]], -1)
+
+
+def test_optimiser_moves_a_perturbed_grasp_back_toward_the_demo(can) -> None:
+    """Demo field = test field = one can; start 2 cm and 8 deg off the demo, nearly open."""
+    field, demo = can
+    initial = perturbed(demo, 4, seed=2)
+    result = optimize(
+        field,
+        demo,
+        field,
+        "cylindrical",
+        dataclasses.replace(FAST, iterations=300),
+        initial=initial,
+    )
+    target = _radius_height(demo.T_world_palm)
+    start = np.linalg.norm(_radius_height(initial.T_world_palm) - target, axis=-1)
+    end = [np.linalg.norm(_radius_height(g.T_world_palm) - target) for g in result]
+    assert end[0] < 0.3 * np.median(start)
+    assert np.median(end) < 0.5 * np.median(start)
+    demo_command = command_from_joints_np("cylindrical", demo.joints)[0]
+    assert abs(result[0].command[0] - demo_command) < 0.1  # the fingers close as in the demo
+    assert abs(0.2 - demo_command) > 0.5
+
+
+def test_gradients_reach_every_reduced_grasp_parameter(can) -> None:
+    field, demo = can
+    problem = _Problem(
+        field, demo, field, "cylindrical", perturbed(demo, 3, 3), FAST, 0.0, can_cloud(200)[0]
+    )
+    problem.energies(refresh=True)["energy"].sum().backward()
+    for parameter in problem.parameters():
+        assert parameter.grad is not None and torch.all(torch.isfinite(parameter.grad))
+        assert parameter.grad.abs().sum() > 0
+
+
+def test_dense_features_path_agrees_with_the_rank_one_path(can) -> None:
+    field, demo = can
+    dense = Field(field.points, field.normals, features=field.dense_features())
+    initial = perturbed(demo, 3, seed=4)
+    config = dataclasses.replace(FAST, iterations=20)
+    rank_one = optimize(field, demo, field, "cylindrical", config, initial=initial)
+    full = optimize(dense, demo, dense, "cylindrical", config, initial=initial)
+    np.testing.assert_allclose(
+        [g.e_feat for g in rank_one], [g.e_feat for g in full], rtol=1e-3, atol=1e-6
+    )
+
+
+def test_collision_penalty_lifts_hand_points_out_of_the_table(can) -> None:
+    field, demo = can
+    initial = perturbed(demo, 4, seed=5)
+    initial.T_world_palm[:, 2, 3] -= 0.04  # push the wrap 4 cm down: fingers into the table
+    config = dataclasses.replace(FAST, iterations=100)
+    on = optimize(
+        field,
+        demo,
+        field,
+        "cylindrical",
+        dataclasses.replace(config, use_collision=True, collision_weight=10.0),
+        table_z=0.0,
+        initial=initial,
+    )
+    off = optimize(field, demo, field, "cylindrical", config, table_z=0.0, initial=initial)
+    hand = HandPoints(config, "cylindrical")
+
+    def lowest(grasps) -> float:
+        joints = torch.as_tensor(np.stack([g.joints for g in grasps]), dtype=torch.float32)
+        T = torch.as_tensor(np.stack([g.T_world_palm for g in grasps]), dtype=torch.float32)
+        return float(hand.world_fk(joints, T)[..., 2].min(dim=1).values.mean())
+
+    assert lowest(on) > lowest(off)
+    assert all(g.e_collision >= 0.0 for g in on)
+
+
+def test_target_joints_are_pushed_past_contact() -> None:
+    joints = joints_from_command_np("pinch", np.array([0.5]))
+    target = pushed_target("pinch", joints, 0.2)
+    moved = primitive_mapping("pinch").active
+    np.testing.assert_allclose(target[~moved], joints[~moved])
+    assert np.all(target[moved] >= joints[moved])
+    assert np.all(target <= JOINT_UPPER_RAD)
+
+
+def test_sampler_baseline_returns_unoptimised_grasps(can) -> None:
+    field, _ = can
+    grasps = sample_only(field, "cylindrical", FAST, table_z=0.0)
+    assert len(grasps) == FAST.n_init and all(g.energy is None for g in grasps)
+    expected = sample_grasps(
+        field.points, field.normals, "cylindrical", FAST.n_init, FAST.seed, table_z=0.0
+    )
+    np.testing.assert_allclose(grasps[0].T_world_palm, expected.T_world_palm[0])
+    assert grasps[0].to_message().primitive == "cylindrical"
+
+
+def test_bad_input_is_a_bad_request(can) -> None:
+    field, demo = can
+    other = Field(field.points, scalars=field.scalars, direction=np.ones(D + 1))
+    with pytest.raises(BadRequestError, match="D=32"):
+        optimize(field, demo, other, "cylindrical", FAST)
+    with pytest.raises(BadRequestError, match="unknown grasp primitive"):
+        optimize(field, demo, field, "power", FAST)
+    with pytest.raises(BadRequestError, match="pinch"):
+        optimize(field, demo, field, "pinch", FAST)
+    with pytest.raises(BadRequestError, match="empty"):
+        optimize(field, demo, Field(np.zeros((0, 3)), features=np.zeros((0, D))), "cylindrical")
+    with pytest.raises(BadRequestError, match="joints"):
+        DemoGrasp(np.eye(4), np.zeros(14), "cylindrical")
+    with pytest.raises(BadRequestError):
+        PlannerConfig(n_init=0)
+    with pytest.raises(BadRequestError):
+        FeatureConfig(k=0)
+
+
+# ---- slow: optimised grasps in PyBullet ---------------------------------------------------
+def _mesh_cloud(scene, count: int) -> tuple[np.ndarray, np.ndarray]:
+    item = scene.objects[0]
+    mesh = default_library().build(item.category, item.seed).mesh().copy()
+    mesh.apply_transform(item.T_world_object)
+    points, faces = trimesh.sample.sample_surface_even(mesh, count, seed=0)
+    return points.astype(np.float32), mesh.face_normals[faces].astype(np.float32)
+
+
+@pytest.mark.slow
+def test_optimised_grasps_hold_a_simulated_can() -> None:
+    """Demo: the known-good wrap on one can; test: a can of another size, other place."""
+    demo_scene = make_scene(3, ["soup can"], n_objects=1)
+    test_scene = make_scene(11, ["soup can"], n_objects=1)
+    demo_points, demo_normals = _mesh_cloud(demo_scene, 3000)
+    test_points, test_normals = _mesh_cloud(test_scene, 3000)
+    demo_centre = demo_scene.objects[0].T_world_object[:3, 3] + np.array([0.0, 0.0, 0.06])
+    demo = wrap_demo(demo_centre)
+    grasps = optimize(
+        height_field(demo_points, demo_normals),
+        demo,
+        height_field(test_points, test_normals),
+        "cylindrical",
+        PlannerConfig(),
+        table_z=0.0,
+    )
+    client = pybullet.connect(pybullet.DIRECT)
+    try:
+        held = [
+            run_trial(
+                test_scene, test_scene.objects[0].name, g.to_message(), TrialProtocol(), client
+            )
+            for g in grasps
+        ]
+    finally:
+        pybullet.disconnect(physicsClientId=client)
+    held_s = [result.held_s for result in held]
+    print("held_s by rank:", [round(value, 2) for value in held_s])
+    assert max(held_s) >= TrialProtocol().hold_duration_s
