@@ -6,12 +6,11 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import pybullet
 import pytest
 import torch
 import trimesh
 from lensdff.evaluator.config import TrialProtocol
-from lensdff.evaluator.trials import run_trial
+from lensdff.evaluator.trials import WorldCache, run_trial
 from lensdff.planner.optimize import (
     DemoGrasp,
     HandPoints,
@@ -267,16 +266,15 @@ def test_optimised_grasps_hold_a_simulated_can() -> None:
         PlannerConfig(),
         table_z=0.0,
     )
-    client = pybullet.connect(pybullet.DIRECT)
+    worlds = WorldCache(max_worlds=1)
     try:
+        target = test_scene.objects[0].name
         held = [
-            run_trial(
-                test_scene, test_scene.objects[0].name, g.to_message(), TrialProtocol(), client
-            )
-            for g in grasps
+            run_trial(test_scene, target, grasp.to_message(), TrialProtocol(), worlds)
+            for grasp in grasps
         ]
     finally:
-        pybullet.disconnect(physicsClientId=client)
+        worlds.close()
     held_s = [result.held_s for result in held]
     print("held_s by rank:", [round(value, 2) for value in held_s])
     assert max(held_s) >= TrialProtocol().hold_duration_s
