@@ -15,13 +15,14 @@ from lensdff.shared.stack import LocalStack, free_port
 def make_stack(
     run_dir: Path, services: tuple[str, ...] = SERVICES, env: dict[str, str] | None = None
 ) -> LocalStack:
-    """A stack on a free loopback port under a unique prefix, so runs never cross-talk."""
+    """A stack on a free loopback port under a unique prefix, so runs never cross-talk,
+    with its demo store in the run folder (never the user's)."""
     return LocalStack(
         run_dir=run_dir,
         port=free_port(),
         prefix=f"test-{uuid.uuid4().hex[:8]}",
         services=services,
-        env=env or {},
+        env={"LENSDFF_DATA_DIR": str(run_dir / "data"), **(env or {})},
     )
 
 

@@ -1,19 +1,298 @@
-"""Distill service, Zenoh endpoints: the demo store and sparse-view feature distillation."""
+"""Distill service, Zenoh endpoints: the demo store and feature-field alignment.
+
+Verbs (contracts in `lensdff.shared.verbs`):
+- `demos/add`: perceived views of a demo + prompt + primitive + expert grasp -> fused
+  cloud with raw features, stored atomically (with the demo grasp's mean raw feature for
+  retrieval); refused when the views come from another vision-language backend.
+- `demos/list`, `demos/get`, `demos/delete`.
+- `field`: test cloud(s) + the test prompt's feature + primitive + mode -> the retrieved
+  demo and both fields aligned at query time (Eq. 1-3), in rank-one form.
+
+Settings (flag, environment, default):
+- `--data-dir`, `LENSDFF_DATA_DIR`, `~/.lensdff/data`: where the store lives.
+- `--backend`, `LENSDFF_DISTILL_BACKEND`, the embedded backend's name: the only
+  vision-language backend whose demos and test clouds this service accepts.
+"""
 
 from __future__ import annotations
 
+import argparse
+import logging
+import os
 import sys
+import time
 from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
 
+import numpy as np
+from lensdff.distill.domain import (
+    MINILM_BACKEND,
+    Cloud,
+    DistillConfig,
+    align,
+    fuse_views,
+    retrieve,
+)
+from lensdff.distill.domain import FeatureField as DomainField
+from lensdff.distill.store import DemoRecord, DemoStore
+from lensdff.shared.config import RuntimeSettings
+from lensdff.shared.errors import BadRequestError
+from lensdff.shared.grasping.features import Field, mean_grasp_feature
+from lensdff.shared.hand.grasp import grasp_from_pose_np, pose_from_grasp_np
+from lensdff.shared.messages import (
+    DemoAddReply,
+    DemoAddRequest,
+    DemoDeleteReply,
+    DemoDeleteRequest,
+    DemoGetReply,
+    DemoGetRequest,
+    DemoList,
+    DemoListRequest,
+    FeatureField,
+    FieldReply,
+    FieldRequest,
+    Grasp,
+    ObjectCloud,
+)
 from lensdff.shared.runtime import Service, run_service
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DistillSettings:
+    data_dir: Path
+    backend: str = MINILM_BACKEND
+
+    @classmethod
+    def from_env(
+        cls, args: argparse.Namespace | None = None, env: dict[str, str] | None = None
+    ) -> DistillSettings:
+        env = dict(os.environ) if env is None else env
+        data_dir = getattr(args, "data_dir", None) or env.get("LENSDFF_DATA_DIR")
+        if not data_dir:
+            home = env.get("LENSDFF_HOME") or str(Path.home() / ".lensdff")
+            data_dir = str(Path(home) / "data")
+        backend = getattr(args, "backend", None) or env.get("LENSDFF_DISTILL_BACKEND")
+        return cls(Path(data_dir).expanduser(), backend or MINILM_BACKEND)
+
+
+def add_distill_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("distill")
+    group.add_argument("--data-dir", default=None, help="demo store folder [LENSDFF_DATA_DIR]")
+    group.add_argument(
+        "--backend", default=None, help="accepted vision-language backend [LENSDFF_DISTILL_BACKEND]"
+    )
+
+
+def tau_key(backend: str) -> str:
+    """CLIP backends are named `clip:<weights>`; they share the paper's CLIP tau."""
+    return "clip" if backend.startswith("clip:") else backend
+
+
+def cloud_of(message: ObjectCloud) -> Cloud:
+    return Cloud(
+        points_world=message.points_world,
+        normals_world=message.normals_world,
+        colors_rgb=message.colors_rgb,
+        features=message.features,
+    )
+
+
+def field_message(field: DomainField) -> FeatureField:
+    return FeatureField(
+        points_world=np.asarray(field.points_world, np.float32),
+        normals_world=np.asarray(field.normals_world, np.float32),
+        scalars=None if field.scalars is None else np.asarray(field.scalars, np.float32),
+        direction=None if field.direction is None else np.asarray(field.direction, np.float32),
+        features=None if field.features is None else np.asarray(field.features, np.float16),
+    )
+
+
+def grasp_of(record: DemoRecord) -> Grasp:
+    _, T_world_palm = pose_from_grasp_np(np.asarray(record.grasp, np.float64))
+    # Re-orthonormalised by the 6D decoding; float32 storage leaves ~1e-7 error.
+    return Grasp(
+        primitive=record.primitive,  # type: ignore[arg-type]
+        T_world_palm=T_world_palm,
+        joints_pre_rad=np.asarray(record.grasp_joints_pre, np.float64),
+        joints_target_rad=np.asarray(record.grasp_joints_target, np.float64),
+        demo_id=record.demo_id,
+    )
 
 
 class DistillService(Service):
     name = "distill"
 
+    def __init__(
+        self,
+        settings: RuntimeSettings,
+        distill: DistillSettings | None = None,
+        config: DistillConfig | None = None,
+    ) -> None:
+        super().__init__(settings)
+        self.distill = distill or DistillSettings.from_env()
+        self.config = config or DistillConfig()
+        self.store = DemoStore(self.distill.data_dir, backend=self.distill.backend)
+        log.info("demo store %s: %d demos", self.store.path, len(self.store.list()))
+        for verb, handler in (
+            ("demos/add", self.add),
+            ("demos/list", self.list),
+            ("demos/get", self.get),
+            ("demos/delete", self.delete),
+            ("field", self.field),
+        ):
+            self.serve(verb, handler)
+
+    @classmethod
+    def from_args(cls, settings: RuntimeSettings, args: argparse.Namespace) -> DistillService:
+        return cls(settings, DistillSettings.from_env(args))
+
+    def backends(self) -> dict[str, str]:
+        return {
+            "vision_language": self.distill.backend,
+            "tau": f"{self.config.tau_for(tau_key(self.distill.backend)):g}",
+            "store": str(self.store.path),
+        }
+
+    def _check_backend(self, backend: str, what: str) -> None:
+        if backend != self.distill.backend:
+            raise BadRequestError(
+                f"{what} were made by vision-language backend {backend!r} but this distill "
+                f"service works with {self.distill.backend!r}: their feature spaces differ"
+            )
+
+    # ---- verbs ---------------------------------------------------------------------
+    def add(self, request: DemoAddRequest) -> DemoAddReply:
+        self._check_backend(request.backend, "the demo's features")
+        dims = {v.features.shape[1] for v in request.views} | {request.language_feature.shape[0]}
+        if len(dims) != 1:
+            raise BadRequestError(
+                "the views and the language feature disagree on the feature dimension: "
+                f"{sorted(dims)}"
+            )
+        if request.grasp.primitive != request.primitive:
+            raise BadRequestError(
+                f"the grasp is a {request.grasp.primitive} grasp but the demo is "
+                f"{request.primitive}"
+            )
+        fused = fuse_views(
+            [cloud_of(v) for v in request.views],
+            voxel_m=request.voxel_m if request.voxel_m is not None else self.config.voxel_m,
+            prune=self.config.prune,
+            prune_radius_m=self.config.prune_radius_m,
+            prune_min_neighbours=self.config.prune_min_neighbours,
+        )
+        grasp = request.grasp
+        features = np.asarray(fused.features, np.float32)
+        grasp_feature = mean_grasp_feature(
+            Field(points=fused.points_world, features=features),
+            grasp.T_world_palm,
+            grasp.joints_target_rad,
+        )
+        record = DemoRecord(
+            object_name=request.object_name,
+            prompt=request.prompt,
+            primitive=request.primitive,
+            backend=request.backend,
+            points_world=np.asarray(fused.points_world, np.float32),
+            normals_world=np.asarray(fused.normals_world, np.float32),
+            colors_rgb=np.asarray(fused.colors_rgb, np.uint8),
+            features=features.astype(np.float16),
+            language_feature=request.language_feature.astype(np.float32),
+            grasp=grasp_from_pose_np(grasp.joints_target_rad, grasp.T_world_palm).astype(
+                np.float32
+            ),
+            grasp_joints_pre=grasp.joints_pre_rad.astype(np.float32),
+            grasp_joints_target=grasp.joints_target_rad.astype(np.float32),
+            grasp_feature=np.asarray(grasp_feature, np.float32),
+            view_index=fused.view_index,
+        )
+        return DemoAddReply(demo=self.store.add(record))
+
+    def list(self, request: DemoListRequest) -> DemoList:
+        return DemoList(demos=self.store.list(request.primitive, request.object_name))
+
+    def get(self, request: DemoGetRequest) -> DemoGetReply:
+        record = self.store.get(request.demo_id)
+        return DemoGetReply(
+            demo=record.summary(),
+            cloud=ObjectCloud(
+                points_world=record.points_world,
+                normals_world=record.normals_world,
+                colors_rgb=record.colors_rgb,
+                features=record.features,
+            ),
+            language_feature=record.language_feature,
+            grasp=grasp_of(record),
+        )
+
+    def delete(self, request: DemoDeleteRequest) -> DemoDeleteReply:
+        self.store.delete(request.demo_id)
+        return DemoDeleteReply(demo_id=request.demo_id)
+
+    def field(self, request: FieldRequest) -> FieldReply:
+        timings: dict[str, float] = {}
+        self._check_backend(request.backend, "the test features")
+        started = time.perf_counter()
+        test = fuse_views(
+            [cloud_of(v) for v in request.test_views],
+            voxel_m=request.voxel_m,
+            prune=len(request.test_views) > 1 and self.config.prune,
+            prune_radius_m=self.config.prune_radius_m,
+            prune_min_neighbours=self.config.prune_min_neighbours,
+        )
+        timings["fuse"] = time.perf_counter() - started
+        t0 = time.perf_counter()
+        scores: dict[str, float] = {}
+        if request.demo_id is not None:
+            demo_id = request.demo_id
+        else:
+            ranking = retrieve(
+                self.store.candidates(request.primitive), request.test_language_feature
+            )
+            demo_id = ranking.best
+            scores = {r.demo_id: r.score for r in ranking.ranking}
+        record = self.store.get(demo_id, check_backend=True)
+        if record.primitive != request.primitive:
+            raise BadRequestError(
+                f"demo {demo_id!r} is a {record.primitive} demo, not {request.primitive}"
+            )
+        timings["retrieve"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        pair = align(
+            record.cloud(),
+            record.language_feature,
+            test,
+            request.test_language_feature,
+            request.mode,
+            self.config.tau_for(tau_key(request.backend)),
+        )
+        timings["align"] = time.perf_counter() - t0
+        demo_field, test_field = field_message(pair.demo), field_message(pair.test)
+        timings["total"] = time.perf_counter() - started
+        return FieldReply(
+            demo=record.summary(),
+            demo_grasp=grasp_of(record),
+            demo_field=demo_field,
+            test_field=test_field,
+            similarity=float(pair.s),
+            tau=float(pair.tau),
+            branch=pair.branch,  # type: ignore[arg-type]
+            retrieval_scores=scores,
+            timings_s=timings,
+        )
+
+    def run(self) -> None:
+        try:
+            super().run()
+        finally:
+            self.store.close()
+
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_service(DistillService, argv)
+    return run_service(DistillService, argv, add_distill_arguments)
 
 
 if __name__ == "__main__":

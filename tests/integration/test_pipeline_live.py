@@ -1,0 +1,141 @@
+"""The whole pipeline over the live stack: perception, demo recording, retrieval, grasping.
+
+Every call crosses Zenoh between separate processes, as it would across hosts.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from lensdff.shared import messages as m
+from lensdff.shared.client import Client
+from lensdff.shared.errors import BadRequestError, NotFoundError, UnavailableError
+from lensdff.shared.pipeline.record import record_demo, scene_of
+from lensdff.shared.sim.camera import observe, test_views
+from lensdff.shared.sim.scene import make_scene
+from lensdff.shared.stack import LocalStack
+
+pytestmark = pytest.mark.slow
+
+DEMO_OBJECT = "water bottle"  # demo object; the test target below is a different one
+TEST_OBJECTS = ["soup can", "sugar box", "plum"]
+
+
+def _views(client: Client, scene: m.Scene, target: str, view_set: str = "test") -> list:
+    reply = client.request(
+        "evaluator",
+        "observe",
+        m.ObserveRequest(scene=scene, view_set=view_set, target=target),
+        timeout_s=60,
+    )
+    assert isinstance(reply, m.ObserveReply)
+    return reply.observations
+
+
+def test_embed_text_answers_plain_json(client: Client) -> None:
+    payload = json.dumps({"prompts": ["a red mug", "the handle of a mug"]}).encode()
+    reply = client.request_bytes(
+        "perception", "embed_text", payload, encoding="application/json", timeout_s=30
+    )
+    assert isinstance(reply, m.TextFeatures)
+    assert reply.features.shape == (2, 384)
+    np.testing.assert_allclose(np.linalg.norm(reply.features, axis=1), 1.0, atol=1e-4)
+
+
+def test_observe_finds_the_prompted_object(client: Client) -> None:
+    scene = scene_of(client, 2000, TEST_OBJECTS)
+    (view, *_) = _views(client, scene, "soup can")
+    reply = client.request(
+        "perception",
+        "observe",
+        m.PerceiveRequest(observation=view, prompt="the soup can"),
+        timeout_s=60,
+    )
+    assert isinstance(reply, m.PerceiveReply)
+    can = next(o for o in scene.objects if o.name == "soup can")
+    centre = reply.cloud.points_world.mean(axis=0)
+    # The cloud's centre lies within the can (radius ~3.4 cm), not on a neighbour.
+    assert np.linalg.norm(centre[:2] - can.T_world_object[:2, 3]) < 0.05
+    assert reply.cloud.features.dtype == np.float16 and reply.cloud.features.shape[1] == 384
+    assert reply.mask.shape == view.depth_m.shape and reply.mask.sum() > 100
+    assert reply.score == max(reply.candidate_scores)
+
+
+def test_perception_bad_input_is_typed_and_it_keeps_serving(client: Client) -> None:
+    scene = scene_of(client, 2000, TEST_OBJECTS)
+    (view, *_) = _views(client, scene, "soup can")
+    with pytest.raises(BadRequestError, match="prompt is empty"):
+        client.request("perception", "observe", m.PerceiveRequest(observation=view, prompt="  "))
+    blank = view.model_copy(update={"depth_m": np.zeros_like(view.depth_m)})
+    with pytest.raises(BadRequestError, match="depth"):
+        client.request(
+            "perception", "observe", m.PerceiveRequest(observation=blank, prompt="a can")
+        )
+    assert isinstance(client.request("perception", "health"), m.Health)
+
+
+def test_record_demo_then_grasp_a_novel_object(client: Client) -> None:
+    demo_scene = scene_of(client, 1000, [DEMO_OBJECT])
+    summary = record_demo(client, demo_scene, DEMO_OBJECT, "cylindrical", "a water bottle")
+    listed = client.request("distill", "demos/list", m.DemoListRequest(primitive="cylindrical"))
+    assert isinstance(listed, m.DemoList)
+    assert summary.demo_id in {d.demo_id for d in listed.demos}
+    got = client.request("distill", "demos/get", m.DemoGetRequest(demo_id=summary.demo_id))
+    assert isinstance(got, m.DemoGetReply) and got.demo.object_name == DEMO_OBJECT
+
+    scene = scene_of(client, 2000, TEST_OBJECTS)
+    reply = client.request(
+        "planner",
+        "grasp",
+        m.GraspRequest(
+            prompt="the soup can",
+            primitive="cylindrical",
+            observations=_views(client, scene, "soup can"),
+            num_grasps=4,
+            table_z_m=scene.table_height_m,
+        ),
+        timeout_s=120,
+    )
+    assert isinstance(reply, m.GraspReply)
+    assert len(reply.grasps) == 4 and reply.demo_id is not None and reply.view_index is not None
+    energies = [g.energy for g in reply.grasps]
+    assert energies == sorted(energies)
+    for stage in ("perception", "alignment", "optimisation", "total"):
+        assert stage in reply.timings_s
+    evaluated = client.request(
+        "evaluator",
+        "evaluate",
+        m.EvaluateRequest(scene=scene, target="soup can", grasps=reply.grasps),
+        timeout_s=120,
+    )
+    assert isinstance(evaluated, m.EvaluateReply) and len(evaluated.results) == 4
+
+
+def test_grasp_without_a_demo_of_the_primitive_is_not_found(client: Client) -> None:
+    scene = scene_of(client, 2000, TEST_OBJECTS)
+    with pytest.raises(NotFoundError, match="no demo"):
+        client.request(
+            "planner",
+            "grasp",
+            m.GraspRequest(
+                prompt="the plum", primitive="lumbrical", observations=_views(client, scene, "plum")
+            ),
+            timeout_s=120,
+        )
+
+
+def test_grasp_names_perception_when_it_is_down(private_stack: LocalStack) -> None:
+    private_stack.up(timeout_s=120)
+    scene = make_scene(2000, TEST_OBJECTS, n_objects=3)
+    views = observe(scene, test_views(scene, "plum")[:1])
+    with private_stack.connect() as client:
+        with pytest.raises(UnavailableError, match="perception"):
+            client.request(
+                "planner",
+                "grasp",
+                m.GraspRequest(prompt="the plum", primitive="tripod", observations=views),
+                timeout_s=60,
+            )
+        assert isinstance(client.request("planner", "health"), m.Health)
