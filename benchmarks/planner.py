@@ -1,0 +1,169 @@
+"""Planner benchmark: `optimize` with the defaults against a plain dense implementation.
+
+    .venv/bin/python benchmarks/planner.py [--repeats 5] [--dense-iterations 20]
+
+- optimize: `PlannerConfig()` defaults (10 initial grasps x 300 iterations, rank-one
+  fields, KD-tree neighbours, FK table) on a 3,000-point test cloud (a can of synthetic
+  height-based scalars, D = 384), median wall time of `--repeats` calls after one warm-up.
+- dense baseline (as SparseDFF): every cloud point weighted by inverse distance for every
+  hand point, full D = 384 features, forward kinematics at every step, same hand points,
+  same energy and Adam; timed over `--dense-iterations` iterations and scaled to 300.
+
+The last line is machine-readable: `optimize_s_median=... dense_s_median=...
+speedup_vs_dense=...`. Grasp-success figures (held > 3 s) are to be appended by a further
+function once perception and distill exist (see `measurements`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import numpy as np
+import torch
+from lensdff.planner.optimize import (
+    DemoGrasp,
+    HandPoints,
+    PlannerConfig,
+    dense_energy,
+    optimize,
+)
+from lensdff.shared.grasping.features import Field
+from lensdff.shared.grasping.sampler import sample_grasps
+from lensdff.shared.hand.grasp import matrix_from_rotation_6d, rotation_6d_from_matrix
+from lensdff.shared.hand.primitives import joints_from_command
+
+FEATURE_DIM = 384
+CLOUD_POINTS = 3000
+
+
+def can_field(count: int = CLOUD_POINTS, seed: int = 0) -> Field:
+    """An upright can (radius 33 mm, height 100 mm) on z = 0, rank-one height scalars."""
+    rng = np.random.default_rng(seed)
+    side = int(count * 0.8)
+    angle = rng.uniform(0.0, 2 * np.pi, side)
+    height = rng.uniform(0.0, 0.10, side)
+    radial = np.stack([np.cos(angle), np.sin(angle), np.zeros(side)], axis=1)
+    top = count - side
+    r = 0.033 * np.sqrt(rng.uniform(0.0, 1.0, top))
+    a = rng.uniform(0.0, 2 * np.pi, top)
+    points = np.concatenate(
+        [
+            radial * 0.033 + np.stack([0 * height, 0 * height, height], axis=1),
+            np.stack([r * np.cos(a), r * np.sin(a), np.full(top, 0.10)], axis=1),
+        ]
+    )
+    normals = np.concatenate([radial, np.tile([0.0, 0.0, 1.0], (top, 1))])
+    direction = rng.normal(size=FEATURE_DIM).astype(np.float32)
+    direction /= np.linalg.norm(direction)
+    scalars = (0.2 + 8.0 * points[:, 2]).astype(np.float32)
+    return Field(points, normals, scalars=scalars, direction=direction)
+
+
+def can_wrap_demo() -> DemoGrasp:
+    """The known-good wrap of tests/grasps.py around the can's axis at 5 cm height."""
+    x, y = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, -1.0])
+    z = np.cross(x, y)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], axis=1)
+    T[:3, 3] = np.array([0.0, 0.0, 0.05]) - 0.036 * x - 0.055 * z
+    joints = np.zeros(15)
+    joints[0:3] = 0.25, 1.4, 1.1
+    for finger in range(1, 5):
+        joints[3 * finger + 1 : 3 * finger + 3] = 1.3, 1.0
+    return DemoGrasp(T, joints, "cylindrical")
+
+
+def time_optimize(field: Field, demo: DemoGrasp, config: PlannerConfig, repeats: int) -> list:
+    optimize(field, demo, field, "cylindrical", config, table_z=0.0)  # warm-up (caches)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        optimize(field, demo, field, "cylindrical", config, table_z=0.0)
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def time_dense(field: Field, demo: DemoGrasp, config: PlannerConfig, iterations: int) -> float:
+    """Seconds per iteration of the dense SparseDFF-style loop (module docstring)."""
+    hand = HandPoints(PlannerConfig(fk_table_steps=None), "cylindrical")
+    points = torch.as_tensor(field.points)
+    features = torch.as_tensor(field.dense_features())  # (N, D)
+    eps, background = config.features.eps_m, 0.0
+
+    def read(query: torch.Tensor) -> torch.Tensor:  # (B, M, 3) -> (B, M, D)
+        inverse = 1.0 / (torch.cdist(query, points[None].expand(len(query), -1, -1)) + eps)
+        weights = inverse / (inverse.sum(-1, keepdim=True) + background)
+        return weights @ features
+
+    with torch.no_grad():
+        demo_features = read(
+            hand.world_fk(
+                torch.as_tensor(demo.joints[None], dtype=torch.float32),
+                torch.as_tensor(demo.T_world_palm[None], dtype=torch.float32),
+            )
+        )[0]
+    initial = sample_grasps(
+        field.points, field.normals, "cylindrical", config.n_init, 0, table_z=0.0
+    )
+    T0 = torch.as_tensor(initial.T_world_palm, dtype=torch.float32)
+    translation = T0[:, :3, 3].clone().requires_grad_(True)
+    rotation_6d = rotation_6d_from_matrix(T0[:, :3, :3]).clone().requires_grad_(True)
+    command = torch.as_tensor(initial.command, dtype=torch.float32).requires_grad_(True)
+    optimiser = torch.optim.Adam([translation, rotation_6d, command], lr=config.lr)
+    start = time.perf_counter()
+    for _ in range(iterations):
+        rotation = matrix_from_rotation_6d(rotation_6d)
+        T = torch.cat([rotation, translation[..., None]], -1)
+        T = torch.cat([T, torch.tensor([0.0, 0.0, 0.0, 1.0]).expand(len(T), 1, 4)], 1)
+        joints = joints_from_command("cylindrical", command)
+        e_feat = dense_energy(demo_features, read(hand.world_fk(joints, T)))
+        e_norm = 1.0 - (rotation[:, :, 0] * T0[:, :3, 0]).sum(-1)
+        optimiser.zero_grad()
+        (e_feat + config.lambda_norm * e_norm).sum().backward()
+        optimiser.step()
+        with torch.no_grad():
+            command.clamp_(0.0, 1.0)
+    return (time.perf_counter() - start) / iterations
+
+
+def measurements(repeats: int, dense_iterations: int) -> dict[str, float]:
+    """The timing figures; a function for the held-3 s figures goes beside this one."""
+    field, demo, config = can_field(), can_wrap_demo(), PlannerConfig()
+    times = time_optimize(field, demo, config, repeats)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.torch_threads or threads)  # same threads as optimize
+    try:
+        dense_per_iteration = time_dense(field, demo, config, dense_iterations)
+    finally:
+        torch.set_num_threads(threads)
+    optimize_s = statistics.median(times)
+    dense_s = dense_per_iteration * config.iterations
+    print(
+        f"optimize (10 x 300, rank-one, k={config.features.k}): "
+        + ", ".join(f"{t:.3f}" for t in times)
+        + " s"
+    )
+    print(f"dense baseline: {dense_per_iteration * 1e3:.1f} ms/iteration over {dense_iterations}")
+    return {
+        "optimize_s_median": optimize_s,
+        "dense_s_median": dense_s,
+        "speedup_vs_dense": dense_s / optimize_s,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--dense-iterations", type=int, default=20)
+    args = parser.parse_args()
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"cpus={os.cpu_count()} load_1min={load:.1f} torch_threads(optimize)=1")
+    figures = measurements(args.repeats, args.dense_iterations)
+    print(" ".join(f"{name}={value:.3f}" for name, value in figures.items()))
+
+
+if __name__ == "__main__":
+    main()
