@@ -37,7 +37,6 @@ class TrialProtocol:
 @dataclass(frozen=True)
 class EvaluatorConfig:
     workers: int = 1  # trial worker processes
-    worlds_per_worker: int = 4  # built scenes each worker keeps (one PyBullet client each)
     protocol: TrialProtocol = TrialProtocol()
 
     @classmethod
@@ -50,6 +49,5 @@ class EvaluatorConfig:
                 overrides[item.name] = type(getattr(TrialProtocol(), item.name))(env[name])
         return cls(
             workers=int(env.get("LENSDFF_EVAL_WORKERS", os.cpu_count() or 1)),
-            worlds_per_worker=int(env.get("LENSDFF_EVAL_WORLDS_PER_WORKER", cls.worlds_per_worker)),
             protocol=TrialProtocol(**overrides),
         )

@@ -1,10 +1,9 @@
 """Evaluator service, Zenoh endpoints: PyBullet scenes, rendered views and grasp trials.
 
 Trials and renders run in worker processes (spawned, never forked: a forked child cannot
-use the parent's Zenoh session). Each worker keeps the worlds of the last few scenes it
-simulated (`trials.WorldCache`, one headless PyBullet client per scene) and restores a
-world's saved state before every trial, so a result depends only on its inputs, not on the
-worker count or on which trials ran before.
+use the parent's Zenoh session). Every trial builds its world in a fresh headless
+PyBullet client, so a result depends only on its inputs, not on the worker count or on
+which trials ran before.
 """
 
 from __future__ import annotations
@@ -41,22 +40,20 @@ JOINT_LIMIT_TOLERANCE_RAD = 1e-3
 
 
 # ---- worker processes -------------------------------------------------------------------
-_WORLDS = None  # this worker's trials.WorldCache, made by _init_worker
-
-
-def _init_worker(worlds_per_worker: int) -> None:
-    from lensdff.evaluator.trials import WorldCache
-
-    global _WORLDS
-    _WORLDS = WorldCache(worlds_per_worker)
+def _init_worker() -> None:
+    import pybullet  # noqa: F401  (import once per worker, not per trial)
 
 
 def _trial(scene: Scene, target: str, grasp: Grasp, protocol: TrialProtocol) -> GraspResult:
-    from lensdff.evaluator.trials import run_trial
+    from lensdff.evaluator.trials import WorldCache, run_trial
 
-    if _WORLDS is None:
-        raise RuntimeError("trial worker started without _init_worker")
-    return run_trial(scene, target, grasp, protocol, _WORLDS)
+    # A fresh world per trial: a world reused across trials (restoreState) was measured to
+    # change 1 of 120 benchmark outcomes with the worker count (docs/evaluation.md, Speed).
+    worlds = WorldCache(max_worlds=1)
+    try:
+        return run_trial(scene, target, grasp, protocol, worlds)
+    finally:
+        worlds.close()
 
 
 def _observe(request: ObserveRequest) -> list[Observation]:
@@ -121,7 +118,6 @@ class EvaluatorService(Service):
             max_workers=self.config.workers,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_init_worker,
-            initargs=(self.config.worlds_per_worker,),
         )
 
     def backends(self) -> dict[str, str]:

@@ -15,11 +15,12 @@ object the hand does not touch scores 0 s.
 
 Speed (docs/evaluation.md, "Speed"): building a world (the objects' collision and render
 meshes, the hand's URDF) costs 25-85 ms, as much as a whole missed trial, so a
-`WorldCache` builds each scene once per process, in its own client, with the hand loaded,
-and saves that state (`saveState`). Every trial starts with `restoreState`, which also
-restores the contact caches, so a trial's outcome depends only on (scene, target, grasp,
-protocol), never on the trials the process ran before. Supports are taken away by moving
-them far out of reach rather than removing the bodies, so the saved state stays valid.
+`WorldCache` builds each scene once, in its own client, with the hand loaded, and saves
+that state (`saveState`); every trial starts with `restoreState`. Measured: on the
+benchmark's multi-object scenes a reused world changed 1 of 120 outcomes with the trial
+history, so the service builds a fresh cache per trial until that is found. Supports are
+taken away by moving them far out of reach rather than removing the bodies, so the saved
+state stays valid.
 """
 
 from __future__ import annotations

@@ -97,5 +97,4 @@ def test_protocol_constants_come_from_one_config() -> None:
         {"LENSDFF_EVAL_WORKERS": "2", "LENSDFF_EVAL_HOLD_DURATION_S": "2.5"}
     )
     assert config.workers == 2 and config.protocol.hold_duration_s == 2.5
-    assert config.worlds_per_worker == EvaluatorConfig().worlds_per_worker
     assert config.protocol.time_step_s == pytest.approx(1 / 240)
