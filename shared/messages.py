@@ -214,7 +214,10 @@ class GraspResult(Part):
     held_s: float = Field(ge=0)
     held_over_s: dict[str, bool]  # "0", "1", "2", "3" -> held longer than that many seconds
     contacts_at_gravity: int = Field(ge=0)
-    pregrasp_penetration: bool
+    pregrasp_penetration: bool  # into the table or another object, beyond the tolerance
+    target_penetration: bool = False  # the pre-shape hand is inside the target itself
+    # The 15 joints when gravity came on: where the fingers stopped on the object.
+    joints_at_contact_rad: JointVector | None = None
 
 
 class DemoSummary(Part):

@@ -128,6 +128,8 @@ grasp_results = st.builds(
     held_over_s=st.dictionaries(st.sampled_from(["0", "1", "2", "3"]), st.booleans()),
     contacts_at_gravity=st.integers(0, 20),
     pregrasp_penetration=st.booleans(),
+    target_penetration=st.booleans(),
+    joints_at_contact_rad=st.none() | joints,
 )
 demo_summaries = st.builds(
     m.DemoSummary,

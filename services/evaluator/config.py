@@ -30,6 +30,9 @@ class TrialProtocol:
     drop_distance_m: float = 0.05
     # Pre-grasp penetration: deeper than this into the table or another object is flagged.
     penetration_tolerance_m: float = 0.005
+    # Pre-grasp overlap with the target itself deeper than this is flagged as
+    # `target_penetration` (the trial still runs; see docs/evaluation.md).
+    target_penetration_tolerance_m: float = 0.01
     # Buckets reported, as in the paper: held longer than 0, 1, 2, 3 s.
     buckets_s: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0)
 

@@ -34,10 +34,12 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet
 from lensdff.evaluator.config import TrialProtocol
+from lensdff.shared.hand.params import JOINT_LOWER_RAD, JOINT_UPPER_RAD
 from lensdff.shared.hand.pybullet_hand import (
     PybulletHand,
     drive_joints,
     load_hand,
+    read_joints,
     reset_joints,
     set_palm_pose,
 )
@@ -145,14 +147,16 @@ def _contact_links(hand: PybulletHand, body_id: int) -> set[int]:
     return {contact[3] for contact in contacts}
 
 
-def _penetrates(hand: PybulletHand, body_ids: list[int], tolerance_m: float) -> bool:
+def _penetration_m(hand: PybulletHand, body_ids: list[int]) -> float:
+    """The deepest overlap (m, >= 0) of the hand with any of `body_ids`."""
+    deepest = 0.0
     for body_id in body_ids:
         closest = pybullet.getClosestPoints(
             hand.body_id, body_id, distance=0.0, physicsClientId=hand.client_id
         )
-        if any(point[8] < -tolerance_m for point in closest):
-            return True
-    return False
+        for point in closest:
+            deepest = max(deepest, -float(point[8]))
+    return deepest
 
 
 def _object_origin_world(loaded: LoadedObject) -> np.ndarray:
@@ -259,9 +263,12 @@ def run_trial(
         loaded.body_id for name, loaded in world.objects.items() if name != target
     ]
     pybullet.performCollisionDetection(physicsClientId=client_id)
-    penetration = _penetrates(hand, supports, protocol.penetration_tolerance_m)
+    penetration = _penetration_m(hand, supports) > protocol.penetration_tolerance_m
+    target_depth_m = _penetration_m(hand, [target_object.body_id])
 
     contacts = close_fingers(world, hand, target, grasp, protocol)
+    # Clipped: the solver may leave a joint a hair past its limit.
+    joints_at_contact = np.clip(read_joints(hand), JOINT_LOWER_RAD, JOINT_UPPER_RAD)
 
     # Gravity onset: only the hand can hold the object now.
     _take_away(world, supports, hand)
@@ -289,4 +296,6 @@ def run_trial(
         held_over_s=buckets(held_s, protocol),
         contacts_at_gravity=contacts,
         pregrasp_penetration=penetration,
+        target_penetration=target_depth_m > protocol.target_penetration_tolerance_m,
+        joints_at_contact_rad=joints_at_contact,
     )

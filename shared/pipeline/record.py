@@ -153,7 +153,17 @@ def record_demo(
                 f"{len(held)}/{len(evaluated.results)} held"
             )
         if held:
-            grasp = sampled.grasps[held[0]]
+            chosen = sampled.grasps[held[0]]
+            contact = evaluated.results[held[0]].joints_at_contact_rad
+            # The demo grasp is the hand as it held the object: the joints where the
+            # fingers stopped, not the closing target pushed past contact.
+            grasp = chosen.model_copy(
+                update={
+                    "joints_target_rad": contact
+                    if contact is not None
+                    else chosen.joints_target_rad
+                }
+            )
             added = client.request(
                 "distill",
                 "demos/add",

@@ -10,8 +10,9 @@ from grasps import can_wrap
 from lensdff.evaluator.config import EvaluatorConfig, TrialProtocol
 from lensdff.evaluator.service import check_grasps, check_target
 from lensdff.evaluator.trials import WorldCache, run_trial
+from lensdff.shared.codec import encode_frame
 from lensdff.shared.errors import BadRequestError
-from lensdff.shared.messages import Scene
+from lensdff.shared.messages import EvaluateReply, GraspResult, Scene
 from lensdff.shared.sim.scene import make_scene
 
 PROTOCOL = TrialProtocol()
@@ -50,6 +51,34 @@ def test_grasp_inside_the_table_is_flagged(can_scene: Scene, worlds: WorldCache)
     assert run_trial(can_scene, "soup can", grasp, PROTOCOL, worlds).pregrasp_penetration
 
 
+def test_a_palm_inside_the_target_is_flagged(can_scene: Scene, worlds: WorldCache) -> None:
+    # The wrap moved 4 cm toward the can: the palm plate sits inside it.
+    grasp = can_wrap(can_scene, offset_world=np.array([0.04, 0.0, 0.0]))
+    result = run_trial(can_scene, "soup can", grasp, PROTOCOL, worlds)
+    assert result.target_penetration and not result.pregrasp_penetration
+    far = can_wrap(can_scene, offset_world=np.array([-0.25, 0.0, 0.0]))
+    assert not run_trial(can_scene, "soup can", far, PROTOCOL, worlds).target_penetration
+
+
+def test_a_held_grasp_reports_where_the_fingers_stopped(
+    can_scene: Scene, worlds: WorldCache
+) -> None:
+    grasp = can_wrap(can_scene)
+    result = run_trial(can_scene, "soup can", grasp, PROTOCOL, worlds)
+    assert result.joints_at_contact_rad is not None
+    # Stopped on the can: short of the closing target on the flexion joints (j1, j2).
+    flexion = np.array([i % 3 != 0 for i in range(15)])
+    stopped = result.joints_at_contact_rad[flexion]
+    target = grasp.joints_target_rad[flexion]
+    assert np.all(stopped <= target + 0.01)
+    assert np.sum(stopped < target - 0.1) >= 4
+
+
+def same(a: GraspResult, b: GraspResult) -> bool:
+    """Equal to the last bit, arrays included (their wire bytes)."""
+    return encode_frame(EvaluateReply(results=[a])) == encode_frame(EvaluateReply(results=[b]))
+
+
 def test_a_trial_does_not_depend_on_the_trials_before_it(can_scene: Scene) -> None:
     """Same (scene, grasp) in a fresh cache, after other grasps, and after another scene's
     world pushed this one out of the cache: the same result, to the last bit."""
@@ -61,10 +90,10 @@ def test_a_trial_does_not_depend_on_the_trials_before_it(can_scene: Scene) -> No
         first = run_trial(can_scene, "soup can", grasp, PROTOCOL, fresh)
         for other in others:
             run_trial(can_scene, "soup can", other, PROTOCOL, fresh)
-        assert run_trial(can_scene, "soup can", grasp, PROTOCOL, fresh) == first
+        assert same(run_trial(can_scene, "soup can", grasp, PROTOCOL, fresh), first)
         run_trial(other_scene, "mug", others[0], PROTOCOL, fresh)  # evicts the can's world
         assert len(fresh) == 1
-        assert run_trial(can_scene, "soup can", grasp, PROTOCOL, fresh) == first
+        assert same(run_trial(can_scene, "soup can", grasp, PROTOCOL, fresh), first)
     finally:
         fresh.close()
 

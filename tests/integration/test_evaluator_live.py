@@ -7,6 +7,7 @@ import pytest
 from grasps import can_wrap
 from lensdff.evaluator.config import EvaluatorConfig
 from lensdff.evaluator.service import EvaluatorService
+from lensdff.shared import codec
 from lensdff.shared import messages as m
 from lensdff.shared.client import Client
 from lensdff.shared.config import RuntimeSettings
@@ -96,4 +97,5 @@ def test_results_do_not_depend_on_the_worker_count() -> None:
             results.append(service.evaluate(request).results)
         finally:
             service._pool.shutdown()
-    assert results[0] == results[1]
+    replies = [codec.encode_frame(m.EvaluateReply(results=r)) for r in results]
+    assert replies[0] == replies[1]  # to the last bit
