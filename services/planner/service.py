@@ -232,7 +232,7 @@ class PlannerService(Service):
                 reply = self._call(
                     "perception",
                     "observe",
-                    PerceiveRequest(observation=view, prompt=request.prompt),
+                    PerceiveRequest(observation=view, prompt=request.prompt, voxel_m=TEST_VOXEL_M),
                 )
             except NotFoundError as error:
                 skipped.append(f"view {index}: {error.message}")

@@ -41,7 +41,9 @@ HOLD_BUCKET = "3"  # a demo grasp must hold longer than 3 s, as the benchmark's 
 class RecordSettings:
     grasps_per_round: int = 16  # sampled and evaluated together
     max_rounds: int = 6  # give up after this many rounds without a holding grasp
-    sample_voxel_m: float = 0.004  # fused cloud resolution sent to the sampler
+    # Each view's cloud is downsampled in perception to this voxel edge: a full-resolution
+    # view has ~20k points x 384 features, 4 views would be a ~75 MB demo.
+    view_voxel_m: float = 0.003
     timeout_s: float = 120.0
 
 
@@ -69,7 +71,12 @@ def scene_of(
 
 
 def perceive_views(
-    client: Client, scene: Scene, target: str, prompt: str, timeout_s: float = 60.0
+    client: Client,
+    scene: Scene,
+    target: str,
+    prompt: str,
+    timeout_s: float = 60.0,
+    voxel_m: float | None = RecordSettings.view_voxel_m,
 ) -> list[PerceiveReply]:
     """The demo views of `target`, each perceived with `prompt`; views without it skipped."""
     observed = client.request(
@@ -85,7 +92,7 @@ def perceive_views(
             reply = client.request(
                 "perception",
                 "observe",
-                PerceiveRequest(observation=view, prompt=prompt),
+                PerceiveRequest(observation=view, prompt=prompt, voxel_m=voxel_m),
                 timeout_s=timeout_s,
             )
         except NotFoundError as error:
@@ -116,7 +123,9 @@ def record_demo(
     progress: Callable[[str], None] | None = None,
 ) -> DemoSummary:
     """Perceive, search a holding grasp, store: the new demo's summary."""
-    perceived = perceive_views(client, scene, object_name, prompt, settings.timeout_s)
+    perceived = perceive_views(
+        client, scene, object_name, prompt, settings.timeout_s, settings.view_voxel_m
+    )
     clouds = [p.cloud for p in perceived]
     points, normals = _fused_points(clouds)
     table_z = float(scene.table_height_m)
