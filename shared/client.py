@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 import json
+import math
 import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
+from dataclasses import dataclass
 from types import TracebackType
 
 import zenoh
@@ -26,6 +32,94 @@ DEFAULT_TIMEOUT_S = 10.0
 # Zenoh ends a get with no reply at once when no queryable matches; a get that ran to
 # (nearly) its timeout was heard but not answered.
 _TIMED_OUT_FRACTION = 0.9
+# A request's attachment (small JSON, see `RequestMeta`) is refused above this size.
+MAX_ATTACHMENT_BYTES = 1024
+# A call made while serving a request gets the caller's remaining time less a reserve to
+# send its own reply: this fraction of what remains, within these bounds (seconds).
+NESTED_RESERVE_FRACTION = 0.1
+NESTED_RESERVE_BOUNDS_S = (0.05, 1.0)
+
+# Monotonic deadline (time.monotonic() seconds) of the request being served on this
+# thread, set by the service runtime around each handler; None outside a request.
+_DEADLINE: ContextVar[float | None] = ContextVar("lensdff_request_deadline", default=None)
+
+
+@dataclass(frozen=True)
+class RequestMeta:
+    """What a request carries besides its payload, as its Zenoh attachment (UTF-8 JSON).
+
+    timeout_s: how long the caller waits for the reply (relative, so host clocks may
+        differ); a service refuses at once work it cannot finish within it, and stops
+        waiting on its own downstream calls before it runs out.
+    request_id: a caller-chosen id, echoed in the attachment of an ok reply.
+    """
+
+    timeout_s: float | None = None
+    request_id: str | None = None
+
+    def encode(self) -> bytes:
+        fields = {"timeout_s": self.timeout_s, "request_id": self.request_id}
+        return json.dumps({k: v for k, v in fields.items() if v is not None}).encode()
+
+    @classmethod
+    def parse(cls, raw: bytes | None) -> RequestMeta:
+        """The attachment of a received query; BadRequestError if it is malformed."""
+        if not raw:
+            return cls()
+        if len(raw) > MAX_ATTACHMENT_BYTES:
+            raise BadRequestError(
+                f"request attachment of {len(raw)} bytes exceeds {MAX_ATTACHMENT_BYTES} bytes"
+            )
+        try:
+            body = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            raise BadRequestError(
+                'request attachment must be UTF-8 JSON like {"timeout_s": 10}'
+            ) from None
+        if not isinstance(body, dict) or not set(body) <= {"timeout_s", "request_id"}:
+            raise BadRequestError(
+                'request attachment must be a JSON object with only "timeout_s", "request_id"'
+            )
+        timeout_s, request_id = body.get("timeout_s"), body.get("request_id")
+        if timeout_s is not None and (
+            isinstance(timeout_s, bool)
+            or not isinstance(timeout_s, (int, float))
+            or not math.isfinite(timeout_s)
+            or timeout_s <= 0
+        ):
+            raise BadRequestError(
+                f"request attachment timeout_s must be a positive number, got {timeout_s!r}"
+            )
+        if request_id is not None and (not isinstance(request_id, str) or len(request_id) > 64):
+            raise BadRequestError("request attachment request_id must be a string of <= 64 chars")
+        return cls(None if timeout_s is None else float(timeout_s), request_id)
+
+
+@contextmanager
+def deadline_scope(deadline: float | None) -> Iterator[None]:
+    """Calls from this thread inside the block finish before `deadline` (monotonic s)."""
+    token = _DEADLINE.set(deadline)
+    try:
+        yield
+    finally:
+        _DEADLINE.reset(token)
+
+
+def budgeted_timeout(timeout_s: float, service: str, verb: str) -> float:
+    """`timeout_s`, shortened to fit the budget of the request being served (if any)."""
+    deadline = _DEADLINE.get()
+    if deadline is None:
+        return timeout_s
+    remaining = deadline - time.monotonic()
+    low, high = NESTED_RESERVE_BOUNDS_S
+    budget = remaining - min(high, max(low, NESTED_RESERVE_FRACTION * remaining))
+    if budget <= 0:
+        raise RequestTimeoutError(
+            f"no time left for {service}/{verb}: the caller's timeout is (nearly) spent",
+            service=service,
+            verb=verb,
+        )
+    return min(timeout_s, budget)
 
 
 class Client:
@@ -87,15 +181,23 @@ class Client:
         encoding: str | None = None,
         timeout_s: float = DEFAULT_TIMEOUT_S,
     ) -> Message:
-        """Send an already-encoded payload (diagnostics, tests, other encoders)."""
+        """Send an already-encoded payload (diagnostics, tests, other encoders).
+
+        Called while serving a request (a service calling another), the timeout is cut
+        to what remains of that request's budget, so the caller hears why in time.
+        """
+        if not (isinstance(timeout_s, (int, float)) and math.isfinite(timeout_s) and timeout_s > 0):
+            raise ValueError(f"timeout_s must be a positive number of seconds, not {timeout_s!r}")
         verb_contract = contract(service, verb)
         key = self.keys.verb(service, verb)
+        timeout_s = budgeted_timeout(float(timeout_s), service, verb)
         started = time.monotonic()
         replies = self.session.get(
             key,
             payload=payload,
             encoding=encoding,
             timeout=timeout_s,
+            attachment=RequestMeta(timeout_s, uuid.uuid4().hex).encode(),
             target=zenoh.QueryTarget.BEST_MATCHING,
             # Replies inherit the query's QoS: block rather than drop large messages.
             congestion_control=zenoh.CongestionControl.BLOCK,

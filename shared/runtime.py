@@ -4,7 +4,13 @@ A `Service` opens a Zenoh session (retrying until the router is up), declares on
 queryable per verb at `<prefix>/<service>/<verb>` and a liveliness token, and answers:
 
 * Zenoh's callback thread only admits a query: it is handed to a bounded worker pool, or
-  refused at once with a typed `busy` error when the queue is full (never blocked).
+  refused at once with a typed `busy` error when the queue is full (never blocked), or
+  when the caller's timeout (sent in the query's attachment, `RequestMeta`) would run out
+  before the work queued ahead of it and its own (estimated from the verb's recent
+  service times) is done. A request that still waited past its caller's timeout is
+  dropped unanswered-for-nobody with a `busy` error instead of being worked on.
+* Handlers run inside the caller's budget: their own calls to other services are cut
+  to it (`deadline_scope`), so a slow dependency is reported before the caller gives up.
 * A worker checks the payload size before decoding, decodes with the wire codec, calls
   the handler, and replies; every failure becomes a typed error sent with `reply_err`.
   Each query is always finished (`with query:`), so no caller waits for its timeout.
@@ -15,6 +21,7 @@ queryable per verb at `<prefix>/<service>/<verb>` and a liveliness token, and an
 from __future__ import annotations
 
 import argparse
+import itertools
 import logging
 import os
 import signal
@@ -23,11 +30,12 @@ import time
 import uuid
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import zenoh
 from lensdff.shared import __version__
-from lensdff.shared.client import Client
+from lensdff.shared.client import Client, RequestMeta, deadline_scope
 from lensdff.shared.codec import ENCODING_JSON, decode, encode
 from lensdff.shared.config import RuntimeSettings, add_runtime_arguments, runtime_settings
 from lensdff.shared.errors import BadRequestError, BusyError, InternalError, LensdffError
@@ -39,6 +47,25 @@ from lensdff.shared.verbs import VerbContract, contract
 log = logging.getLogger(__name__)
 
 Handler = Callable[[Any], Any]
+
+# Weight of the newest service time in each verb's running estimate (exponential mean).
+SERVICE_TIME_SMOOTHING = 0.3
+
+
+@dataclass
+class _Admitted:
+    """A request admitted to the worker pool (under `Service._in_flight_changed`)."""
+
+    verb: str
+    estimate_s: float  # expected handler time when admitted
+    deadline: float | None  # monotonic time the caller stops waiting; None: unknown
+    admitted: float  # monotonic time it was admitted
+    started: float | None = None  # monotonic time a worker took it
+
+    def remaining_work_s(self, now: float) -> float:
+        if self.started is None:
+            return self.estimate_s
+        return max(0.0, self.estimate_s - (now - self.started))
 
 
 def error_payload(error: LensdffError) -> bytes:
@@ -65,6 +92,9 @@ class Service:
         self._started = time.monotonic()
         self._capacity = settings.workers + settings.queue_size
         self._in_flight = 0
+        self._admitted: dict[int, _Admitted] = {}
+        self._tickets = itertools.count()
+        self._service_time_s: dict[str, float] = {}  # verb -> smoothed handler time
         self._in_flight_changed = threading.Condition()
         self._stop = threading.Event()
         self._executor: ThreadPoolExecutor | None = None
@@ -163,45 +193,117 @@ class Service:
         self, key: str, verb_contract: VerbContract, handler: Handler
     ) -> Callable[[zenoh.Query], None]:
         def admit(query: zenoh.Query) -> None:  # runs on Zenoh's thread: must not block
-            if verb_contract.inline:
-                self._answer(query, key, verb_contract, handler)
+            received = time.monotonic()
+            try:
+                attachment = query.attachment
+                meta = RequestMeta.parse(attachment.to_bytes() if attachment is not None else None)
+            except BadRequestError as error:
+                error.service, error.verb = self.name, verb_contract.name
+                self._refuse(query, error)
                 return
+            if verb_contract.inline:
+                self._answer(query, key, verb_contract, handler, meta)
+                return
+            deadline = None if meta.timeout_s is None else received + meta.timeout_s
             with self._in_flight_changed:
-                admitted = self._in_flight < self._capacity and not self._stop.is_set()
-                if admitted:
-                    self._in_flight += 1
-            if not admitted:
-                with query:
-                    query.reply_err(
-                        error_payload(
-                            BusyError(
-                                f"{self.name} is at capacity ({self._capacity} requests in work "
-                                "or queued); retry later or add workers (LENSDFF_WORKERS)",
-                                service=self.name,
-                                verb=verb_contract.name,
-                            )
-                        ),
-                        encoding=ENCODING_JSON,
-                    )
+                refusal = self._admission_refusal(verb_contract.name, deadline, received)
+                if refusal is None:
+                    ticket = self._admit(verb_contract.name, deadline)
+            if refusal is not None:
+                self._refuse(query, BusyError(refusal, service=self.name, verb=verb_contract.name))
                 return
             assert self._executor is not None
-            self._executor.submit(self._work, query, key, verb_contract, handler)
+            self._executor.submit(self._work, ticket, query, key, verb_contract, handler, meta)
 
         return admit
 
+    def _admission_refusal(self, verb: str, deadline: float | None, now: float) -> str | None:
+        """Why a request must be refused now (None: admit it). Holds `_in_flight_changed`."""
+        if self._stop.is_set():
+            return f"{self.name} is shutting down; retry on another instance or later"
+        if self._in_flight >= self._capacity:
+            return (
+                f"{self.name} is at capacity ({self._capacity} requests in work or queued); "
+                "retry later or add workers (LENSDFF_WORKERS)"
+            )
+        if deadline is None or self._in_flight < self.settings.workers:
+            return None  # a free worker takes it at once (or the caller set no timeout)
+        ahead_s = sum(a.remaining_work_s(now) for a in self._admitted.values())
+        expected_s = ahead_s / self.settings.workers + self._service_time_s.get(verb, 0.0)
+        if now + expected_s > deadline:
+            return (
+                f"{self.name} would not finish {verb} within the caller's timeout of "
+                f"{deadline - now:.3g} s: about {expected_s:.3g} s of work is queued with it "
+                f"({self._in_flight} requests); retry later or with a longer timeout"
+            )
+        return None
+
+    def _admit(self, verb: str, deadline: float | None) -> int:
+        """Count a request in (holds `_in_flight_changed`); returns its ticket."""
+        self._in_flight += 1
+        ticket = next(self._tickets)
+        self._admitted[ticket] = _Admitted(
+            verb, self._service_time_s.get(verb, 0.0), deadline, time.monotonic()
+        )
+        return ticket
+
+    def _refuse(self, query: zenoh.Query, error: LensdffError) -> None:
+        with query:
+            query.reply_err(error_payload(error), encoding=ENCODING_JSON)
+
     def _work(
-        self, query: zenoh.Query, key: str, verb_contract: VerbContract, handler: Handler
+        self,
+        ticket: int,
+        query: zenoh.Query,
+        key: str,
+        verb_contract: VerbContract,
+        handler: Handler,
+        meta: RequestMeta,
     ) -> None:
+        started = time.monotonic()
+        with self._in_flight_changed:
+            admitted = self._admitted[ticket]
+            admitted.started = started
         try:
-            self._answer(query, key, verb_contract, handler)
+            if admitted.deadline is not None and started >= admitted.deadline:
+                # The caller has given up: working on it would only delay those who wait.
+                self._refuse(
+                    query,
+                    BusyError(
+                        f"{self.name} is overloaded: this {verb_contract.name} request waited "
+                        f"{started - admitted.admitted:.3g} s in "
+                        "the queue, past the caller's timeout",
+                        service=self.name,
+                        verb=verb_contract.name,
+                    ),
+                )
+                return
+            with deadline_scope(admitted.deadline):
+                served = self._answer(query, key, verb_contract, handler, meta)
+            if served:
+                elapsed = time.monotonic() - started
+                with self._in_flight_changed:
+                    previous = self._service_time_s.get(verb_contract.name)
+                    self._service_time_s[verb_contract.name] = (
+                        elapsed
+                        if previous is None
+                        else previous + SERVICE_TIME_SMOOTHING * (elapsed - previous)
+                    )
         finally:
             with self._in_flight_changed:
                 self._in_flight -= 1
+                del self._admitted[ticket]
                 self._in_flight_changed.notify_all()
 
     def _answer(
-        self, query: zenoh.Query, key: str, verb_contract: VerbContract, handler: Handler
-    ) -> None:
+        self,
+        query: zenoh.Query,
+        key: str,
+        verb_contract: VerbContract,
+        handler: Handler,
+        meta: RequestMeta,
+    ) -> bool:
+        """Decode, handle, reply (ok or typed error); True when the handler gave a reply."""
         verb = verb_contract.name
         with query:
             try:
@@ -223,7 +325,9 @@ class Service:
                         f"{verb_contract.reply.__name__}"
                     )
                 body, encoding = encode(reply)
-                query.reply(key, body, encoding=encoding)
+                echo = RequestMeta(request_id=meta.request_id).encode() if meta.request_id else None
+                query.reply(key, body, encoding=encoding, attachment=echo)
+                return True
             except LensdffError as error:
                 error.service = error.service or self.name
                 error.verb = error.verb or verb
@@ -238,6 +342,7 @@ class Service:
                     verb=verb,
                 )
                 query.reply_err(error_payload(internal), encoding=ENCODING_JSON)
+        return False
 
     # ---- common verbs ---------------------------------------------------------------
     def _health(self, _request: HealthRequest) -> Health:
