@@ -112,12 +112,14 @@ def _frame(type_name: str, body: Any, arrays: list[np.ndarray]) -> bytes:
 
 def decode(payload: bytes, expected: type[M]) -> M:
     """Parse a frame or plain JSON payload into `expected`, or raise a typed BadRequest."""
-    if payload[:4] == MAGIC:
-        body = _decode_frame_body(payload, expected)
-    else:
-        body = _decode_json_body(payload)
     try:
+        if payload[:4] == MAGIC:
+            body = _decode_frame_body(payload, expected)
+        else:
+            body = _decode_json_body(payload)
         return expected.model_validate(body)
+    except RecursionError:  # JSON nested thousands deep: no message is
+        raise WireFormatError("payload JSON is nested too deeply to be a message") from None
     except ValidationError as error:
         raise BadRequestError(
             f"invalid {expected.__name__}: {describe_validation_error(error)}",
