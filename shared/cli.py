@@ -91,6 +91,12 @@ def build_parser() -> argparse.ArgumentParser:
         "grasp", parents=[runtime], help="grasp an object of a simulated scene via the planner"
     )
     jobs.add_grasp_arguments(grasp)
+    from lensdff.shared.pipeline import tune
+
+    tune_parser = commands.add_parser(
+        "tune", parents=[runtime], help="tune tau by grasp success on the demo objects"
+    )
+    tune.add_arguments(tune_parser)
     commands.add_parser("train-vision", help="train the embedded vision model (see --help)")
     commands.add_parser("render-grasp", help="picture of a hand grasping an object (PNG)")
     return parser
@@ -125,6 +131,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from lensdff.shared.pipeline.main_job import run
 
             return run(args, main_job=args.command == "run")
+        if args.command == "tune":
+            from lensdff.shared.pipeline.tune import main as tune_main
+
+            return tune_main(args)
         if args.command == "demo":
             from lensdff.shared.pipeline.commands import demo_main
 

@@ -371,6 +371,9 @@ class FieldRequest(Message):
     mode: Mode = "lensdff"
     demo_id: DemoId | None = None  # skip retrieval and use this demo
     voxel_m: float | None = Field(default=None, gt=0, le=0.1)
+    tau: float | None = Field(default=None, ge=-1, le=1)  # Eq. 2 threshold; None: configured
+    # Retrieval skips demos of these objects (validation of tau on demo objects).
+    exclude_objects: list[ObjectName] = Field(default_factory=list, max_length=64)
 
 
 class FieldReply(Message):
@@ -419,6 +422,8 @@ class GraspRequest(Message):
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
     table_z_m: float | None = None
     sampler_only: bool = False  # skip optimisation: the sampler baseline
+    tau: float | None = Field(default=None, ge=-1, le=1)  # Eq. 2 threshold; None: configured
+    exclude_objects: list[ObjectName] = Field(default_factory=list, max_length=64)
 
 
 class GraspReply(Message):

@@ -17,6 +17,7 @@ Settings (flag, environment, default):
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import sys
@@ -86,6 +87,34 @@ def add_distill_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+TAU_FILE = "tau.json"  # {backend name: tau}, written by `lensdff tune tau`
+
+
+def read_tau_file(path: Path) -> dict[str, float]:
+    """Tuned thresholds; a missing file is empty, a malformed one an error naming it."""
+    if not path.exists():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+        tuned = {str(k): float(v) for k, v in data.items()}
+    except (ValueError, TypeError, AttributeError) as error:
+        raise BadRequestError(f"{path}: not a JSON object of backend -> tau ({error})") from None
+    for backend, tau in tuned.items():
+        if not -1.0 <= tau <= 1.0:
+            raise BadRequestError(f"{path}: tau for {backend!r} is {tau}, outside [-1, 1]")
+    return tuned
+
+
+def write_tau_file(path: Path, backend: str, tau: float) -> None:
+    """Set one backend's tau, atomically (temp file + rename)."""
+    tuned = read_tau_file(path)
+    tuned[backend] = float(tau)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_suffix(".tmp")
+    temporary.write_text(json.dumps(tuned, indent=2, sort_keys=True))
+    os.replace(temporary, path)
+
+
 def tau_key(backend: str) -> str:
     """CLIP backends are named `clip:<weights>`; they share the paper's CLIP tau."""
     return "clip" if backend.startswith("clip:") else backend
@@ -135,6 +164,8 @@ class DistillService(Service):
         self.distill = distill or DistillSettings.from_env()
         self.config = config or DistillConfig()
         self.store = DemoStore(self.distill.data_dir, backend=self.distill.backend)
+        self._tau_file = self.distill.data_dir / TAU_FILE
+        self._tau_cache: tuple[float, dict[str, float]] | None = None
         log.info("demo store %s: %d demos", self.store.path, len(self.store.list()))
         for verb, handler in (
             ("demos/add", self.add),
@@ -152,9 +183,23 @@ class DistillService(Service):
     def backends(self) -> dict[str, str]:
         return {
             "vision_language": self.distill.backend,
-            "tau": f"{self.config.tau_for(tau_key(self.distill.backend)):g}",
+            "tau": f"{self.tau(self.distill.backend):g}",
             "store": str(self.store.path),
         }
+
+    def tau(self, backend: str) -> float:
+        """Eq. 2 threshold: the tuned one (`<data dir>/tau.json`, re-read when it changes),
+        else the configured default of the backend."""
+        try:
+            mtime = self._tau_file.stat().st_mtime
+        except FileNotFoundError:
+            mtime = -1.0
+        if self._tau_cache is None or self._tau_cache[0] != mtime:
+            self._tau_cache = (mtime, read_tau_file(self._tau_file))
+        tuned = self._tau_cache[1]
+        if backend in tuned:
+            return tuned[backend]
+        return self.config.tau_for(tau_key(backend))
 
     def _check_backend(self, backend: str, what: str) -> None:
         if backend != self.distill.backend:
@@ -249,9 +294,15 @@ class DistillService(Service):
         if request.demo_id is not None:
             demo_id = request.demo_id
         else:
-            ranking = retrieve(
-                self.store.candidates(request.primitive), request.test_language_feature
-            )
+            excluded = {
+                d.demo_id
+                for name in request.exclude_objects
+                for d in self.store.list(object_name=name)
+            }
+            candidates = [
+                c for c in self.store.candidates(request.primitive) if c[0] not in excluded
+            ]
+            ranking = retrieve(candidates, request.test_language_feature)
             demo_id = ranking.best
             scores = {r.demo_id: r.score for r in ranking.ranking}
         record = self.store.get(demo_id, check_backend=True)
@@ -267,7 +318,7 @@ class DistillService(Service):
             test,
             request.test_language_feature,
             request.mode,
-            self.config.tau_for(tau_key(request.backend)),
+            request.tau if request.tau is not None else self.tau(request.backend),
         )
         timings["align"] = time.perf_counter() - t0
         demo_field, test_field = field_message(pair.demo), field_message(pair.test)

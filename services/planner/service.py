@@ -194,6 +194,8 @@ class PlannerService(Service):
                 test_language_feature=perceived.language_feature,
                 mode=request.mode,
                 voxel_m=TEST_VOXEL_M,
+                tau=request.tau,
+                exclude_objects=request.exclude_objects,
             ),
         )
         assert isinstance(field, FieldReply)

@@ -1,0 +1,162 @@
+"""`lensdff tune tau`: choose Eq. 2's threshold by grasp success in simulation (real2sim).
+
+The validation split is the demo objects only (never a test object): each demo object is
+grasped, prompted as in its demo, with the demos of the *other* objects (its own are
+excluded from retrieval). Tau only decides, per target, which language vectors alignment
+uses: each side its own (s >= tau) or both the fused one (s < tau). So every validation
+target is run once each way (tau = -1 forces "own", tau = 1 forces "fused"), and the
+success for any tau is read off exactly: sum over targets of the outcome of the branch
+that tau picks for that target's s. The best tau is written to the distill service's
+`<data dir>/tau.json`, which it re-reads on the next request.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from lensdff.shared.client import Client
+from lensdff.shared.errors import LensdffError
+from lensdff.shared.messages import (
+    EvaluateReply,
+    EvaluateRequest,
+    GraspReply,
+    GraspRequest,
+    Health,
+    ObserveReply,
+    ObserveRequest,
+)
+from lensdff.shared.pipeline.main_job import _stack_for, ensure_demos
+from lensdff.shared.pipeline.plan import demo_specs
+from lensdff.shared.pipeline.record import scene_of
+from lensdff.shared.stack import default_run_dir
+from tqdm import tqdm
+
+TAU_GRID = tuple(round(t, 2) for t in np.arange(0.0, 1.0001, 0.05))
+HOLD_BUCKET = "3"
+
+
+@dataclass
+class ValidationOutcome:
+    object_name: str
+    primitive: str
+    similarity: float | None  # s of the retrieved demo's prompt and this prompt
+    held_own: int  # grasps held > 3 s with each side's own language vector
+    held_fused: int  # ... with the fused vector on both sides
+    grasps: int
+    error: str | None = None
+
+
+def _held(client: Client, scene, target: str, request: GraspRequest, timeout_s: float):  # type: ignore[no-untyped-def]
+    reply = client.request("planner", "grasp", request, timeout_s=timeout_s)
+    assert isinstance(reply, GraspReply)
+    evaluated = client.request(
+        "evaluator",
+        "evaluate",
+        EvaluateRequest(scene=scene, target=target, grasps=reply.grasps),
+        timeout_s=timeout_s,
+    )
+    assert isinstance(evaluated, EvaluateReply)
+    return reply, sum(bool(r.held_over_s.get(HOLD_BUCKET)) for r in evaluated.results)
+
+
+def validate(client: Client, num_grasps: int, timeout_s: float = 300.0) -> list[ValidationOutcome]:
+    outcomes = []
+    for demo_scene, spec in tqdm(demo_specs(), desc="validation targets", unit="target"):
+        scene = scene_of(client, demo_scene.seed, list(demo_scene.objects))
+        views = client.request(
+            "evaluator",
+            "observe",
+            ObserveRequest(scene=scene, view_set="test", target=spec.object_name),
+            timeout_s=timeout_s,
+        )
+        assert isinstance(views, ObserveReply)
+        common = dict(
+            prompt=spec.prompt,
+            primitive=spec.primitive,
+            observations=views.observations,
+            num_grasps=num_grasps,
+            table_z_m=scene.table_height_m,
+            exclude_objects=[spec.object_name],
+        )
+        try:
+            own, held_own = _held(
+                client, scene, spec.object_name, GraspRequest(**common, tau=-1.0), timeout_s
+            )
+            _, held_fused = _held(
+                client, scene, spec.object_name, GraspRequest(**common, tau=1.0), timeout_s
+            )
+        except LensdffError as error:
+            outcomes.append(
+                ValidationOutcome(spec.object_name, spec.primitive, None, 0, 0, 0, error.message)
+            )
+            continue
+        outcomes.append(
+            ValidationOutcome(
+                spec.object_name, spec.primitive, own.similarity, held_own, held_fused, num_grasps
+            )
+        )
+    return outcomes
+
+
+def success_curve(outcomes: list[ValidationOutcome]) -> list[tuple[float, float]]:
+    """(tau, fraction held > 3 s) over the grid, from the per-target own/fused outcomes."""
+    usable = [o for o in outcomes if o.error is None and o.similarity is not None]
+    total = sum(o.grasps for o in usable)
+    curve = []
+    for tau in TAU_GRID:
+        held = sum(o.held_own if o.similarity >= tau else o.held_fused for o in usable)  # type: ignore[operator]
+        curve.append((tau, held / total if total else 0.0))
+    return curve
+
+
+def best_tau(curve: list[tuple[float, float]], current: float) -> float:
+    """Highest success; among equals the one nearest the current value (no change for noise)."""
+    top = max(value for _, value in curve)
+    return min((tau for tau, value in curve if value == top), key=lambda t: abs(t - current))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("what", choices=["tau"], help="what to tune")
+    parser.add_argument("--grasps", type=int, default=10, help="grasps per target and branch")
+    parser.add_argument("--run-dir", type=Path, default=None, help="default ~/.lensdff/stack")
+    parser.add_argument("--dry-run", action="store_true", help="print the curve, write nothing")
+
+
+def main(args: argparse.Namespace) -> int:
+    from lensdff.distill.service import TAU_FILE, write_tau_file
+
+    stack, started_here = _stack_for(args.run_dir or default_run_dir())
+    try:
+        with stack.connect() as client:
+            for note in ensure_demos(client, full=True):
+                print(note, flush=True)
+            health = client.request("distill", "health")
+            assert isinstance(health, Health)
+            outcomes = validate(client, args.grasps)
+    finally:
+        if started_here:
+            stack.down()
+    backend = health.backends["vision_language"]
+    current = float(health.backends["tau"])
+    print(f"{'object':<16} {'primitive':<12} {'s':>6} {'own':>5} {'fused':>6}")
+    for o in outcomes:
+        s = "" if o.similarity is None else f"{o.similarity:.3f}"
+        print(
+            f"{o.object_name:<16} {o.primitive:<12} {s:>6} {o.held_own:>5} {o.held_fused:>6}"
+            + (f"  ({o.error})" if o.error else "")
+        )
+    curve = success_curve(outcomes)
+    print("tau   held>3s")
+    for tau, value in curve:
+        print(f"{tau:4.2f}  {100 * value:5.1f} %  " + "#" * round(40 * value))
+    chosen = best_tau(curve, current)
+    print(f"best tau for {backend}: {chosen:.2f} (was {current:.2f})")
+    if not args.dry_run:
+        path = Path(health.backends["store"]).parent / TAU_FILE
+        write_tau_file(path, backend, chosen)
+        print(f"wrote {path}; distill uses it from the next request")
+    print(f"tau={chosen:.2f} previous_tau={current:.2f} targets={len(outcomes)}")
+    return 0

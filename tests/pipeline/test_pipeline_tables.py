@@ -1,0 +1,102 @@
+"""The benchmark's bookkeeping: success fractions, the tau curve, the report files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from lensdff.distill.service import read_tau_file, write_tau_file
+from lensdff.shared.errors import BadRequestError
+from lensdff.shared.pipeline.bench import BenchmarkResult, TargetOutcome
+from lensdff.shared.pipeline.main_job import summary_line
+from lensdff.shared.pipeline.plan import DEMO_OBJECTS, TEST_OBJECTS, TEST_SCENES
+from lensdff.shared.pipeline.report import write_report
+from lensdff.shared.pipeline.tune import ValidationOutcome, best_tau, success_curve
+
+
+def _outcome(method: str, layout: int, held: list[float], error: str | None = None):
+    return TargetOutcome(
+        method=method,
+        layout=layout,
+        scene_seed=2000,
+        target="soup can",
+        primitive="cylindrical",
+        prompt="the soup can",
+        held_s=held,
+        held_over={b: sum(h > float(b) or (b == "3" and h >= 3.0) for h in held) for b in "0123"},
+        error=error,
+    )
+
+
+def test_fractions_count_failed_requests_as_misses() -> None:
+    result = BenchmarkResult(
+        outcomes=[
+            _outcome("lensdff", 0, [3.0, 3.0, 0.5, 0.0]),
+            _outcome("lensdff", 0, [], error="not_found: no view"),
+            _outcome("sampler", 0, [0.0, 0.0, 0.0, 3.0]),
+            _outcome("sampler", 0, [0.0, 0.0, 0.0, 0.0]),
+        ],
+        layouts=[0],
+        num_grasps=4,
+        wall_s=1.0,
+    )
+    assert result.fraction("lensdff", "3") == pytest.approx(2 / 8)
+    assert result.fraction("lensdff", "0") == pytest.approx(3 / 8)
+    assert result.fraction("sampler", "3") == pytest.approx(1 / 8)
+    line = summary_line(result)
+    assert line.startswith("sampler_held3s=0.125 lensdff_held3s=0.250 lensdff_held0s=0.375")
+    assert line.endswith("grasps=8")
+
+
+def test_the_report_has_the_table_the_chart_and_the_json(tmp_path: Path) -> None:
+    result = BenchmarkResult(
+        outcomes=[_outcome("lensdff", 0, [3.0, 0.0]), _outcome("lensdff", 1, [3.0, 3.0])],
+        layouts=[0, 1],
+        num_grasps=2,
+        wall_s=2.0,
+    )
+    report = write_report(result, tmp_path)
+    text = report.read_text()
+    assert "| lensdff | 75.0 % ± 35.4" in text
+    assert (tmp_path / "success.png").stat().st_size > 1000
+    data = json.loads((tmp_path / "benchmark.json").read_text())
+    assert data["summary"]["lensdff"]["by_layout_held_over_3s"] == [0.5, 1.0]
+
+
+def test_tau_curve_takes_each_targets_branch_from_its_similarity() -> None:
+    outcomes = [
+        # s = 0.7: "own" for tau <= 0.7, else "fused"
+        ValidationOutcome("mug", "pinch", 0.7, held_own=2, held_fused=6, grasps=10),
+        # s = 0.3: "own" only for tau <= 0.3
+        ValidationOutcome("apple", "tripod", 0.3, held_own=5, held_fused=1, grasps=10),
+        ValidationOutcome("bowl", "pinch", None, 0, 0, 0, error="no demo"),
+    ]
+    curve = dict(success_curve(outcomes))
+    assert curve[0.0] == pytest.approx((2 + 5) / 20)  # both own
+    assert curve[0.5] == pytest.approx((2 + 1) / 20)  # mug own, apple fused
+    assert curve[0.75] == pytest.approx((6 + 1) / 20)  # both fused
+    # Ties (0.0 .. 0.3 and 0.75 .. 1.0 both give 35 %) go to the value nearest the current.
+    assert best_tau(list(curve.items()), current=0.6) == 0.75
+    assert best_tau(list(curve.items()), current=0.1) == 0.1
+
+
+def test_tau_file_round_trip_and_refusal(tmp_path: Path) -> None:
+    path = tmp_path / "tau.json"
+    assert read_tau_file(path) == {}
+    write_tau_file(path, "embedded-minilm-v1", 0.55)
+    write_tau_file(path, "clip:vit", 0.63)
+    assert read_tau_file(path) == {"embedded-minilm-v1": 0.55, "clip:vit": 0.63}
+    path.write_text('{"embedded-minilm-v1": 3}')
+    with pytest.raises(BadRequestError, match="outside"):
+        read_tau_file(path)
+
+
+def test_benchmark_objects_are_disjoint_and_in_the_library() -> None:
+    from lensdff.shared.sim.objects import default_library
+
+    library = default_library()
+    assert not DEMO_OBJECTS & TEST_OBJECTS
+    assert len(TEST_OBJECTS) == 12 and len(TEST_SCENES) == 4
+    for name in DEMO_OBJECTS | TEST_OBJECTS:
+        assert name in library
