@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# The README's main job: set up if needed, start the local stack (embedded Zenoh router +
-# the four services as processes), check every service's health and the link speed.
+# The README's main job: set up if needed, then `lensdff run`: start the local stack
+# (embedded Zenoh router + the four services as processes), record or load the demo set,
+# grasp every target of the test scenes through the planner, evaluate the grasps in
+# PyBullet and write the report (lensdff-report/report.md). Extra arguments go to
+# `lensdff run` (e.g. --full for every method over 3 layouts).
 set -euo pipefail
 repo_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 source "$repo_root/scripts/setup.sh"
 cd "$repo_root"
-lensdff stack up "$@"
-lensdff health
-lensdff ping planner --size 1MB --count 20
-echo "The stack keeps running; stop it with: .venv/bin/lensdff stack down"
+lensdff run "$@"
