@@ -245,7 +245,7 @@ def payloads(draw: st.DrawFn, service: str, verb: VerbContract) -> tuple[str, by
                 damaged[at : at + dtype.itemsize] = np.array(poison, dtype).tobytes()
                 return mutation, join_frame(header, bytes(damaged))
     if mutation == "plain_json_leaf":
-        body = json.loads(message.model_dump_json())
+        body = header["body"]  # arrays, if any, stay {"$array": i}: invalid as plain JSON
         paths = list(leaves(body))
         if paths:
             body = replaced(
