@@ -52,6 +52,7 @@ class TargetOutcome:
     similarity: float | None = None
     timings_s: dict[str, float] = field(default_factory=dict)
     error: str | None = None
+    best_grasp: dict | None = None  # the lowest-energy grasp (Grasp fields, JSON-able)
 
 
 @dataclass
@@ -60,6 +61,7 @@ class BenchmarkResult:
     layouts: list[int]
     num_grasps: int
     wall_s: float
+    scenes: dict[int, Scene] = field(default_factory=dict)  # by seed (for pictures)
 
     def grasps(self, method: str) -> int:
         return sum(len(o.held_s) if o.error is None else 0 for o in self._of(method)) + sum(
@@ -175,6 +177,11 @@ def run_target(
     except LensdffError as error:
         outcome.error = f"{error.code}: {error.message}"
         return outcome
+    if reply.grasps:
+        best = reply.grasps[0].model_dump(mode="python")
+        for name in ("T_world_palm", "joints_pre_rad", "joints_target_rad"):
+            best[name] = best[name].tolist()
+        outcome.best_grasp = best
     outcome.held_s = [r.held_s for r in evaluated.results]
     outcome.held_over = {
         b: sum(bool(r.held_over_s.get(b)) for r in evaluated.results) for b in BUCKETS
@@ -194,10 +201,12 @@ def run_benchmark(
 ) -> BenchmarkResult:
     started = time.perf_counter()
     outcomes = []
+    scenes: dict[int, Scene] = {}
     for layout in layouts:
         for test_scene in scenes:
             seed = layout_seed(test_scene, layout)
             scene = scene_of(client, seed, test_scene.objects)
+            scenes[seed] = scene
             for target in test_scene.targets:
                 views = client.request(
                     "evaluator",
@@ -221,4 +230,6 @@ def run_benchmark(
                     outcomes.append(outcome)
                     if progress is not None:
                         progress(outcome)
-    return BenchmarkResult(outcomes, list(layouts), num_grasps, time.perf_counter() - started)
+    return BenchmarkResult(
+        outcomes, list(layouts), num_grasps, time.perf_counter() - started, scenes
+    )

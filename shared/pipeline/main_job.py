@@ -28,7 +28,7 @@ from lensdff.shared.pipeline.bench import (
 )
 from lensdff.shared.pipeline.plan import TEST_SCENES, DemoScene, DemoSpec, demo_specs
 from lensdff.shared.pipeline.record import NoHoldingGraspError, record_demo, scene_of
-from lensdff.shared.pipeline.report import success_table, write_report
+from lensdff.shared.pipeline.report import grasp_pictures, success_table, write_report
 from lensdff.shared.stack import LocalStack, default_run_dir
 from tqdm import tqdm
 
@@ -151,6 +151,7 @@ def add_arguments(parser: argparse.ArgumentParser, *, main_job: bool) -> None:
     )
     parser.add_argument("--layouts", type=int, default=None, help="scene layouts (seeds)")
     parser.add_argument("--json", type=Path, default=None, help="also write the table here")
+    parser.add_argument("--no-pictures", action="store_true", help="skip the grasp pictures")
     if main_job:
         parser.add_argument(
             "--keep-stack", action="store_true", help="leave the stack running afterwards"
@@ -176,7 +177,10 @@ def run(args: argparse.Namespace, *, main_job: bool) -> int:
     finally:
         if started_here and not getattr(args, "keep_stack", False):
             stack.down()
-    report = write_report(result, args.out)
+    pictures = []
+    if "lensdff" in result.methods() and not getattr(args, "no_pictures", False):
+        pictures = grasp_pictures(result, args.out)
+    report = write_report(result, args.out, pictures)
     if args.json is not None:
         result.write_json(args.json)
     print(success_table(result))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import statistics
 from pathlib import Path
 
+import numpy as np
 from lensdff.shared.pipeline.bench import BUCKETS, BenchmarkResult
 
 
@@ -85,6 +86,34 @@ def success_chart(result: BenchmarkResult, path: Path) -> None:
     plt.close(fig)
 
 
+def grasp_pictures(
+    result: BenchmarkResult, out_dir: Path, method: str = "lensdff", layout: int = 0
+) -> list[Path]:
+    """A picture of each target's best grasp of `method` (fingers closed, PyBullet)."""
+    from lensdff.evaluator.render import render_grasp_png
+    from lensdff.shared.messages import Grasp
+    from tqdm import tqdm
+
+    chosen = [
+        o
+        for o in result.outcomes
+        if o.method == method
+        and o.layout == layout
+        and o.best_grasp
+        and o.scene_seed in result.scenes
+    ]
+    paths = []
+    for outcome in tqdm(chosen, desc="grasp pictures", unit="picture"):
+        fields = dict(outcome.best_grasp)  # type: ignore[arg-type]
+        for name in ("T_world_palm", "joints_pre_rad", "joints_target_rad"):
+            fields[name] = np.asarray(fields[name], dtype=np.float64)
+        grasp = Grasp.model_validate(fields)
+        name = f"grasp-{outcome.scene_seed}-{outcome.target.replace(' ', '_')}.png"
+        scene = result.scenes[outcome.scene_seed]
+        paths.append(render_grasp_png(scene, outcome.target, grasp, out_dir / name, 480, 360))
+    return paths
+
+
 def write_report(
     result: BenchmarkResult, out_dir: Path, pictures: list[Path] | None = None
 ) -> Path:
@@ -113,7 +142,7 @@ def write_report(
         target_table(result),
     ]
     if pictures:
-        parts += ["", "## Best grasps", ""]
+        parts += ["", "## Best grasp of each target (lowest energy, fingers closed)", ""]
         parts += [f"![{p.stem}]({p.name})" for p in pictures]
     report = out_dir / "report.md"
     report.write_text("\n".join(parts) + "\n")

@@ -100,3 +100,20 @@ def test_benchmark_objects_are_disjoint_and_in_the_library() -> None:
     assert len(TEST_OBJECTS) == 12 and len(TEST_SCENES) == 4
     for name in DEMO_OBJECTS | TEST_OBJECTS:
         assert name in library
+
+
+def test_grasp_pictures_are_written_for_the_best_grasps(tmp_path: Path) -> None:
+    from lensdff.evaluator.render import example_wrap
+    from lensdff.shared.pipeline.report import grasp_pictures
+    from lensdff.shared.sim.scene import make_scene
+
+    scene = make_scene(3, ["soup can"], n_objects=1)
+    outcome = _outcome("lensdff", 0, [3.0])
+    outcome.scene_seed = scene.seed
+    grasp = example_wrap(scene, "soup can").model_dump(mode="python")
+    outcome.best_grasp = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in grasp.items()}
+    json.dumps(outcome.best_grasp)  # what benchmark.json stores must be JSON
+    result = BenchmarkResult([outcome], [0], 1, 1.0, scenes={scene.seed: scene})
+    (picture,) = grasp_pictures(result, tmp_path)
+    assert picture.exists() and picture.stat().st_size > 5000
+    assert "grasp-3-soup_can" in write_report(result, tmp_path, [picture]).read_text()
