@@ -74,6 +74,11 @@ class SegmentConfig:
     crop_pad_fraction: float = 0.1  # of the box's larger side, on each side
     crop_pad_min_px: int = 8
     threshold: float = 0.2  # default cosine threshold; each backend should pass its own
+    # Parts of one object that clustering split apart (at a depth jump) are merged back: a
+    # candidate scoring at least this fraction of the winner's score whose mask comes
+    # within `merge_gap_px` of the winner's in the image.
+    merge_score_ratio: float = 0.6
+    merge_gap_px: int = 3
     # (the perception service passes `PerceptionConfig.select_threshold`)
     score_max_pixels: int = 1024  # a candidate's score pools at most this many of its pixels
     # -- output cloud
@@ -520,24 +525,48 @@ def _normals_toward_camera(
     return np.asarray(cloud.normals, dtype=np.float32)
 
 
-def _voxel_downsample(
-    voxel_size_m: float,
-    uv: np.ndarray,
-    points_world: np.ndarray,
-    normals_world: np.ndarray,
-    colors_rgb: np.ndarray,
-    features: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """One point per occupied voxel: the mean point, the mean normal and feature (both
-    renormalised), the mean colour, and the pixel of the voxel's first point."""
-    inverse, first = voxel_indices(points_world, voxel_size_m)
-    n = len(first)
-    return (
-        uv[first],
-        voxel_mean(points_world, inverse, n),
-        normalize(voxel_mean(normals_world, inverse, n)),
-        np.clip(np.round(voxel_mean(colors_rgb, inverse, n)), 0, 255).astype(np.uint8),
-        normalize(voxel_mean(features, inverse, n)),
+def _merge_parts(
+    candidates: list[Candidate],
+    scores: list[float],
+    best: int,
+    threshold: float,
+    config: SegmentConfig,
+) -> list[int]:
+    """The winner and every candidate that scores at least `merge_score_ratio` of it and
+    whose mask touches a member's mask in the image (within
+    `merge_gap_px`), grown transitively. Occlusion splits one object at a depth jump, so
+    the pieces are far apart in 3D but adjacent in the image."""
+    from scipy.ndimage import binary_dilation
+
+    floor = config.merge_score_ratio * scores[best]
+    pending = [i for i in range(len(candidates)) if i != best and scores[i] >= floor]
+    members = [best]
+    if not pending:
+        return members
+    structure = np.ones((2 * config.merge_gap_px + 1,) * 2, dtype=bool)
+    reach = binary_dilation(candidates[best].mask, structure)
+    grown = True
+    while grown and pending:
+        grown = False
+        for i in list(pending):
+            if (reach & candidates[i].mask).any():
+                members.append(i)
+                pending.remove(i)
+                reach |= binary_dilation(candidates[i].mask, structure)
+                grown = True
+    return members
+
+
+def _union(candidates: list[Candidate], members: list[int]) -> Candidate:
+    mask = np.zeros_like(candidates[members[0]].mask)
+    for i in members:
+        mask |= candidates[i].mask
+    ys, xs = np.nonzero(mask)
+    return Candidate(
+        mask=mask,
+        bbox_xyxy=(int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1),
+        uv=np.concatenate([candidates[i].uv for i in members]),
+        points_world=np.concatenate([candidates[i].points_world for i in members]),
     )
 
 
@@ -560,7 +589,8 @@ def segment(
     the mask-pooled, unit-normalised features `backend.encode_crop` gives at its pixels
     (crop = the candidate's box, padded). The best one wins if its score reaches
     `threshold` (default `config.threshold`; each backend has its own scale). With
-    `voxel_size_m`, the output cloud keeps one point per voxel (see `_voxel_downsample`).
+    `voxel_size_m`, the output cloud keeps one point per voxel: the mean point, the features
+    and colour of the voxel's first pixel, normals estimated on the downsampled points.
 
     Raises `BadRequestError` for malformed arrays, `NotFoundError` when the view has no
     candidate or none reaches the threshold (`details`: "best_score", "scores").
@@ -606,20 +636,32 @@ def segment(
             details={"best_score": scores[best], "scores": scores, "threshold": threshold},
         )
 
-    winner = candidates[best]
-    with _timed(timings_s, "pool"):
-        features = dense_crops[best].sample(winner.uv)  # (N, D) raw per-pixel features
+    with _timed(timings_s, "merge"):
+        members = _merge_parts(candidates, scores, best, threshold, config)
+    if len(members) == 1:
+        winner, dense = candidates[best], dense_crops[best]
+    else:
+        # One object over-segmented (a depth jump between a teddy's head and body): the
+        # parts that also match the prompt and touch the winner join it, re-encoded as one.
+        winner = _union(candidates, members)
+        with _timed(timings_s, "encode"):
+            dense = backend.encode_crop(
+                view.rgb, padded_box(winner.bbox_xyxy, height, width, config)
+            )
     uv, points_world = winner.uv, winner.points_world
+    if voxel_size_m is not None:
+        # Downsample before reading features: one feature per voxel, at its first pixel.
+        with _timed(timings_s, "downsample"):
+            inverse, first = voxel_indices(points_world, voxel_size_m)
+            points_world = voxel_mean(points_world, inverse, len(first))
+            uv = uv[first]
+    with _timed(timings_s, "features"):
+        features = dense.sample(uv)  # (N, D) raw per-pixel features
     with _timed(timings_s, "normals"):
         normals_world = _normals_toward_camera(
             points_world, view.camera_position_world, config.normal_knn
         )
     colors_rgb = view.rgb[uv[:, 1], uv[:, 0]]
-    if voxel_size_m is not None:
-        with _timed(timings_s, "downsample"):
-            uv, points_world, normals_world, colors_rgb, features = _voxel_downsample(
-                voxel_size_m, uv, points_world, normals_world, colors_rgb, features
-            )
     timings_s["total"] = time.perf_counter() - start
     log.debug("segmented %d candidates, scores %s, timings %s", len(candidates), scores, timings_s)
     return Segmentation(
