@@ -424,6 +424,11 @@ class GraspRequest(Message):
     sampler_only: bool = False  # skip optimisation: the sampler baseline
     tau: float | None = Field(default=None, ge=-1, le=1)  # Eq. 2 threshold; None: configured
     exclude_objects: list[ObjectName] = Field(default_factory=list, max_length=64)
+    # Ablations: perceive every view and fuse them (multi-view test) instead of the first
+    # view that shows the object; the table/scene collision penalty on or off (None: the
+    # planner's setting).
+    fuse_views: bool = False
+    collision: bool | None = None
 
 
 class GraspReply(Message):

@@ -36,6 +36,7 @@ from lensdff.shared.messages import (
     Grasp,
     GraspReply,
     GraspRequest,
+    ObjectCloud,
     OptimizeRequest,
     PerceiveReply,
     PerceiveRequest,
@@ -167,6 +168,11 @@ class PlannerService(Service):
         started = time.perf_counter()
         timings: dict[str, float] = {}
         perceived, view_index, skipped = self._perceive(request, timings)
+        clouds = [perceived.cloud]
+        if request.fuse_views:
+            t0 = time.perf_counter()
+            clouds += self._perceive_rest(request, view_index, skipped)
+            timings["perception_extra_views"] = time.perf_counter() - t0
         if request.sampler_only:
             t0 = time.perf_counter()
             ranked = sample_only(
@@ -190,7 +196,7 @@ class PlannerService(Service):
             FieldRequest(
                 primitive=request.primitive,
                 backend=perceived.backend,
-                test_views=[perceived.cloud],
+                test_views=clouds,
                 test_language_feature=perceived.language_feature,
                 mode=request.mode,
                 voxel_m=TEST_VOXEL_M,
@@ -211,6 +217,7 @@ class PlannerService(Service):
             request.num_grasps,
             request.seed,
             request.table_z_m,
+            request.collision,
         )
         timings["optimisation"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - started
@@ -251,6 +258,29 @@ class PlannerService(Service):
             details={"views": skipped},
         )
 
+    def _perceive_rest(
+        self, request: GraspRequest, first: int, skipped: list[str]
+    ) -> list[ObjectCloud]:
+        """The object in every view after `first` that shows it (multi-view test)."""
+        clouds = []
+        for index in range(first + 1, len(request.observations)):
+            try:
+                reply = self._call(
+                    "perception",
+                    "observe",
+                    PerceiveRequest(
+                        observation=request.observations[index],
+                        prompt=request.prompt,
+                        voxel_m=TEST_VOXEL_M,
+                    ),
+                )
+            except NotFoundError as error:
+                skipped.append(f"view {index}: {error.message}")
+                continue
+            assert isinstance(reply, PerceiveReply)
+            clouds.append(reply.cloud)
+        return clouds
+
     def _call(self, service: str, verb: str, message):  # type: ignore[no-untyped-def]
         try:
             return self.client.request(service, verb, message, timeout_s=CALL_TIMEOUT_S)
@@ -270,7 +300,17 @@ class PlannerService(Service):
         except LensdffError as error:
             raise type(error)(f"{service}/{verb}: {error.message}", details=error.details) from None
 
-    def _optimize(self, demo_field, demo_grasp, test_field, primitive, num_grasps, seed, table_z):  # type: ignore[no-untyped-def]
+    def _optimize(  # type: ignore[no-untyped-def]
+        self,
+        demo_field,
+        demo_grasp,
+        test_field,
+        primitive,
+        num_grasps,
+        seed,
+        table_z,
+        collision=None,
+    ):
         if demo_field.dim != test_field.dim:
             raise BadRequestError(
                 f"the demo field has feature dimension {demo_field.dim} but the test field "
@@ -291,7 +331,12 @@ class PlannerService(Service):
             demo,
             test_field,
             primitive,
-            replace(self.config, n_init=num_grasps, seed=seed),
+            replace(
+                self.config,
+                n_init=num_grasps,
+                seed=seed,
+                use_collision=self.config.use_collision if collision is None else collision,
+            ),
             table_z=table_z,
         )
 

@@ -34,6 +34,10 @@ from lensdff.shared.pipeline.plan import TEST_SCENES, TestScene, TestTarget
 from lensdff.shared.pipeline.record import scene_of
 
 METHODS: tuple[str, ...] = ("sampler", "none", "enhance", "lensdff")
+# Beyond the alignment ablations: multi-view test clouds (every test view that shows the
+# target, fused) and the planner's collision penalty (hand below the table plane).
+ABLATIONS: tuple[str, ...] = ("lensdff_multiview", "lensdff_collision")
+ALL_METHODS: tuple[str, ...] = METHODS + ABLATIONS
 BUCKETS: tuple[str, ...] = ("3", "2", "1", "0")
 
 
@@ -93,8 +97,8 @@ class BenchmarkResult:
         return {stage: statistics.median(values) for stage, values in sorted(stages.items())}
 
     def methods(self) -> list[str]:
-        return [m for m in METHODS if self._of(m)] + sorted(
-            {o.method for o in self.outcomes} - set(METHODS)
+        return [m for m in ALL_METHODS if self._of(m)] + sorted(
+            {o.method for o in self.outcomes} - set(ALL_METHODS)
         )
 
     def to_json(self) -> dict:
@@ -148,10 +152,12 @@ def run_target(
                 primitive=target.primitive,  # type: ignore[arg-type]
                 observations=views.observations,
                 num_grasps=num_grasps,
-                mode="lensdff" if method == "sampler" else method,  # type: ignore[arg-type]
+                mode=method if method in ("none", "enhance") else "lensdff",  # type: ignore[arg-type]
                 seed=seed,
                 table_z_m=scene.table_height_m,
                 sampler_only=method == "sampler",
+                fuse_views=method == "lensdff_multiview",
+                collision=True if method == "lensdff_collision" else None,
             ),
             timeout_s=timeout_s,
         )

@@ -21,6 +21,7 @@ from lensdff.shared.client import Client
 from lensdff.shared.errors import LensdffError
 from lensdff.shared.messages import DemoList, DemoListRequest
 from lensdff.shared.pipeline.bench import (
+    ALL_METHODS,
     METHODS,
     BenchmarkResult,
     TargetOutcome,
@@ -147,7 +148,7 @@ def add_arguments(parser: argparse.ArgumentParser, *, main_job: bool) -> None:
     parser.add_argument("--grasps", type=int, default=10, help="grasps per target (paper: 10)")
     parser.add_argument("--full", action="store_true", help="all methods, 3 layouts, all demos")
     parser.add_argument(
-        "--methods", default=None, help=f"comma-separated subset of {', '.join(METHODS)}"
+        "--methods", default=None, help=f"comma-separated subset of {', '.join(ALL_METHODS)}"
     )
     parser.add_argument("--layouts", type=int, default=None, help="scene layouts (seeds)")
     parser.add_argument("--json", type=Path, default=None, help="also write the table here")
@@ -162,11 +163,11 @@ def run(args: argparse.Namespace, *, main_job: bool) -> int:
     methods = (
         tuple(m.strip() for m in args.methods.split(",") if m.strip())
         if args.methods
-        else (METHODS if args.full or not main_job else QUICK_METHODS)
+        else (ALL_METHODS if args.full else METHODS if not main_job else QUICK_METHODS)
     )
-    unknown = set(methods) - set(METHODS)
+    unknown = set(methods) - set(ALL_METHODS)
     if unknown:
-        raise ValueError(f"unknown methods {sorted(unknown)}; choose from {', '.join(METHODS)}")
+        raise ValueError(f"unknown methods {sorted(unknown)}; choose from {', '.join(ALL_METHODS)}")
     layouts = tuple(range(args.layouts)) if args.layouts else (FULL_LAYOUTS if args.full else (0,))
     stack, started_here = _stack_for(args.run_dir or default_run_dir())
     try:
