@@ -9,9 +9,12 @@
   hand point, full D = 384 features, forward kinematics at every step, same hand points,
   same energy and Adam; timed over `--dense-iterations` iterations and scaled to 300.
 
+- grasp success: optimised grasps against the sampler's on the simulation benchmark's
+  test scenes (the 12 targets, 10 grasps each), over a live local stack with the
+  benchmark's demo set (recorded if missing), judged by the evaluator. `--no-sim` skips it.
+
 The last line is machine-readable: `optimize_s_median=... dense_s_median=...
-speedup_vs_dense=...`. Grasp-success figures (held > 3 s) are to be appended by a further
-function once perception and distill exist (see `measurements`).
+speedup_vs_dense=... held3s_optimized=... held3s_sampler=...`.
 """
 
 from __future__ import annotations
@@ -154,14 +157,37 @@ def measurements(repeats: int, dense_iterations: int) -> dict[str, float]:
     }
 
 
+def grasp_success() -> dict[str, float]:
+    """Held > 3 s of optimised (lensdff) vs sampled grasps on the benchmark's test scenes."""
+    from lensdff.shared.pipeline.main_job import _stack_for, benchmark, ensure_demos
+    from lensdff.shared.stack import default_run_dir
+
+    stack, started_here = _stack_for(default_run_dir())
+    try:
+        with stack.connect() as client:
+            for note in ensure_demos(client, full=False):
+                print(note)
+            result = benchmark(client, ("sampler", "lensdff"), (0,), 10)
+    finally:
+        if started_here:
+            stack.down()
+    return {
+        "held3s_optimized": result.fraction("lensdff", "3"),
+        "held3s_sampler": result.fraction("sampler", "3"),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--dense-iterations", type=int, default=20)
+    parser.add_argument("--no-sim", action="store_true", help="timing only, no grasp trials")
     args = parser.parse_args()
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"cpus={os.cpu_count()} load_1min={load:.1f} torch_threads(optimize)=1")
     figures = measurements(args.repeats, args.dense_iterations)
+    if not args.no_sim:
+        figures.update(grasp_success())
     print(" ".join(f"{name}={value:.3f}" for name, value in figures.items()))
 
 
