@@ -128,7 +128,11 @@ def summary_line(result: BenchmarkResult) -> str:
 
 def _stack_for(run_dir: Path) -> tuple[LocalStack, bool]:
     existing = LocalStack.load(run_dir)
-    if existing is not None and all(p.alive() for p in existing.processes.values()):
+    if (
+        existing is not None
+        and existing.processes
+        and all(p.alive() for p in existing.processes.values())
+    ):
         return existing, False
     stack = LocalStack(run_dir=run_dir)
     print(f"starting the local stack (router on {stack.endpoint} + 4 services) ...", flush=True)
