@@ -207,12 +207,12 @@ def run_benchmark(
 ) -> BenchmarkResult:
     started = time.perf_counter()
     outcomes = []
-    scenes: dict[int, Scene] = {}
+    built: dict[int, Scene] = {}
     for layout in layouts:
         for test_scene in scenes:
             seed = layout_seed(test_scene, layout)
             scene = scene_of(client, seed, test_scene.objects)
-            scenes[seed] = scene
+            built[seed] = scene
             for target in test_scene.targets:
                 views = client.request(
                     "evaluator",
@@ -237,5 +237,5 @@ def run_benchmark(
                     if progress is not None:
                         progress(outcome)
     return BenchmarkResult(
-        outcomes, list(layouts), num_grasps, time.perf_counter() - started, scenes
+        outcomes, list(layouts), num_grasps, time.perf_counter() - started, built
     )
