@@ -139,3 +139,23 @@ def test_grasp_names_perception_when_it_is_down(private_stack: LocalStack) -> No
                 timeout_s=60,
             )
         assert isinstance(client.request("planner", "health"), m.Health)
+
+
+def test_benchmark_runs_a_scene_and_writes_the_report(client: Client, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from lensdff.shared.pipeline.bench import run_benchmark
+    from lensdff.shared.pipeline.plan import TEST_SCENES
+    from lensdff.shared.pipeline.report import grasp_pictures, write_report
+
+    # Needs the cylindrical demo recorded above; a target whose primitive has no demo comes
+    # back as a typed not_found outcome, the others as evaluated grasps.
+    result = run_benchmark(client, ("lensdff",), scenes=[TEST_SCENES[0]], num_grasps=2)
+    by_target = {o.target: o for o in result.outcomes}
+    assert set(by_target) == {"soup can", "sugar box", "plum"}
+    can = by_target["soup can"]
+    assert can.error is None and len(can.held_s) == 2 and can.best_grasp is not None
+    for outcome in result.outcomes:
+        assert (outcome.error is None) == (len(outcome.held_s) == 2)
+        assert outcome.error is None or outcome.error.startswith("not_found")
+    pictures = grasp_pictures(result, tmp_path)
+    report = write_report(result, tmp_path, pictures).read_text()
+    assert "| lensdff |" in report and 1 <= len(pictures) <= 3
