@@ -542,11 +542,14 @@ def train_encoder(
 
 
 # ---- held-out evaluation -------------------------------------------------------------------
-def _pooled_similarity(features: Any, mask: np.ndarray, text: np.ndarray) -> float:
-    """Cosine of the mask-pooled (mean, renormalised) pixel feature with `text: (D,)`."""
+def _mask_pooled(features: Any, mask: np.ndarray) -> np.ndarray:
+    """The mask-pooled feature `(D,)`: mean of the pixels' features, renormalised.
+
+    As the segmenter scores a cluster.
+    """
     v, u = np.nonzero(mask)
     pooled = features.sample(np.stack([u, v], axis=1)).mean(axis=0)
-    return float(pooled @ text / max(np.linalg.norm(pooled), 1e-8))
+    return pooled / max(float(np.linalg.norm(pooled)), 1e-8)
 
 
 def _mean_similarity(features: Any, mask: np.ndarray, text: np.ndarray) -> float:
@@ -602,6 +605,9 @@ def evaluate_backend(
                     for n in visible
                 ]
                 features = backend.encode_crops(rgb, boxes)
+                pooled = np.stack(
+                    [_mask_pooled(f, masks[n]) for f, n in zip(features, visible, strict=True)]
+                )  # (candidates, D)
                 colour = library.build(target.category, target.seed).colour_word
                 prompts = {
                     "named": [
@@ -615,10 +621,7 @@ def evaluate_backend(
                         continue
                     counter = named if kind == "named" else paraphrased
                     for prompt, text in zip(texts, backend.encode_text(texts), strict=True):
-                        scores = [
-                            _pooled_similarity(f, masks[n], text)
-                            for f, n in zip(features, visible, strict=True)
-                        ]
+                        scores = pooled @ text
                         hit = visible[int(np.argmax(scores))] == target.name
                         counter["hits"] += int(hit)
                         counter["total"] += 1

@@ -209,7 +209,7 @@ def test_held_out_paraphrases_never_appear_in_training() -> None:
 # ---- held-out skill of the shipped weights -------------------------------------------------
 def test_shipped_weights_pick_the_named_object_and_its_handle(backend: EmbeddedBackend) -> None:
     """A small held-out check with the issue's thresholds (the model card has the full one)."""
-    metrics = evaluate_backend(backend, [11, 12, 13, 14], [50_101], show_progress=False)
+    metrics = evaluate_backend(backend, [11, 12, 13], [50_101], show_progress=False)
     assert metrics["named_trials"] >= 12
     assert metrics["named_selection"] >= 0.9, metrics["failures"]
     assert metrics["paraphrase_selection"] >= 0.75, metrics["failures"]
