@@ -72,7 +72,9 @@ class EncoderArchitecture:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> EncoderArchitecture:
-        fields = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        fields: dict[str, Any] = {
+            k: tuple(v) if isinstance(v, list) else v for k, v in data.items()
+        }
         return cls(**fields)
 
 

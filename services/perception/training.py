@@ -56,6 +56,7 @@ from lensdff.perception.embedded import (
     square_crop_region,
 )
 from lensdff.shared.errors import BadRequestError
+from lensdff.shared.messages import Scene
 from lensdff.shared.sim import (
     SceneError,
     build_world,
@@ -283,15 +284,17 @@ def _scene_samples(job: tuple[int, TrainingConfig, int, int]) -> dict[str, np.nd
     colours = list(PALETTE)
     rng = np.random.default_rng(scene_seed)
     out: dict[str, list[Any]] = {k: [] for k in ("crops", "ow", "pw", "pk", "cat", "col", "view")}
+    scene: Scene | None
     try:
         scene = make_scene(scene_seed, n_objects=3)
     except SceneError:  # these three do not fit on the table: no crops from this seed
-        poses, scene = [], None
+        scene = None
     with direct_client() as client_id:
-        poses = []
+        poses: list[np.ndarray] = []
         if scene is not None:
             build_world(scene, client_id)
         for v in range(config.views_per_scene if scene is not None else 0):
+            assert scene is not None
             target = scene.objects[int(rng.integers(len(scene.objects)))].name
             if v == 0:
                 poses.append(test_views(scene, target)[int(rng.integers(3))])
@@ -312,7 +315,8 @@ def _scene_samples(job: tuple[int, TrainingConfig, int, int]) -> dict[str, np.nd
         for v, T_world_camera in enumerate(poses):
             rgb = render_observation(client_id, T_world_camera).rgb
             truth = render_ground_truth_mask(client_id, T_world_camera)
-            for item in scene.objects:  # type: ignore[union-attr]
+            assert scene is not None
+            for item in scene.objects:
                 mask = truth.mask(item.name)
                 if mask.sum() < config.min_object_px:
                     continue
