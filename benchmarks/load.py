@@ -87,7 +87,7 @@ class LoadConfig:
             ("soup can", "sugar box", "plum"),
             "soup can",
             "cylindrical",
-            ("the soup can", "a tin can", "the blue can"),
+            ("the soup can", "a soup can"),
         ),
         TargetSpec(
             2001,
@@ -216,6 +216,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--settle-s", type=float, default=10.0, help="wait before 'after' RSS")
     parser.add_argument("--sample-s", type=float, default=0.2, help="RSS sampling period")
     parser.add_argument("--seed", type=int, default=0, help="request mix")
+    parser.add_argument(
+        "--rounds", type=int, default=1, help="repeat the whole load (RSS printed per round)"
+    )
     parser.add_argument("--keep", action="store_true", help="leave the run folder in place")
     args = parser.parse_args(argv)
     config = LoadConfig()
@@ -306,15 +309,21 @@ def main(argv: list[str] | None = None) -> int:
                     with lock:
                         outcomes.append(outcome)
 
-        threads = [threading.Thread(target=robot, args=(j,)) for j in jobs]
-        started = time.monotonic()
-        for thread in threads:
-            thread.start()
-        for thread in threads:
-            thread.join()
-        wall_s = time.monotonic() - started
-        time.sleep(args.settle_s)
-        after = sampler.rss()
+        wall_s = 0.0
+        per_round: list[dict[str, int]] = []
+        for round_index in range(args.rounds):
+            threads = [threading.Thread(target=robot, args=(j,)) for j in jobs]
+            started = time.monotonic()
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join()
+            wall_s += time.monotonic() - started
+            time.sleep(args.settle_s)
+            per_round.append(sampler.rss())
+            total = sum(v for k, v in per_round[-1].items() if k != "router")
+            print(f"round {round_index + 1}: services' RSS {total / 2**20:.0f} MiB", flush=True)
+        after = per_round[-1]
         sampler.stop()
     finally:
         stack.down()
@@ -333,6 +342,13 @@ def main(argv: list[str] | None = None) -> int:
     total_before = sum(before[s] for s in services)
     total_after = sum(after[s] for s in services)
     growth = 100.0 * (total_after - total_before) / total_before
+    if len(per_round) > 1:
+        first = sum(per_round[0][s] for s in services)
+        print(
+            f"growth after round 1: {100.0 * (first - total_before) / total_before:.1f} %, "
+            f"from round 1 to round {len(per_round)}: "
+            f"{100.0 * (total_after - first) / first:.1f} %"
+        )
     requests = len(outcomes)
     print(
         f"wall {wall_s:.1f} s, throughput {counts['answered'] / wall_s:.2f} grasps/s, "
