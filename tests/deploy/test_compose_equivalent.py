@@ -5,7 +5,9 @@ Read from compose.yaml (and compose.tls.yaml): each service's environment (image
 ones Docker itself makes: the router's name `zenoh:7447` becomes a free loopback port, a
 mount target (`/data`, `/certs`) becomes a temporary directory, and zenohd becomes the
 embedded zenoh-python router (the same config file, without the REST plugin, which
-zenoh-python does not have). Then every service's health check runs, and requests cross.
+zenoh-python does not have). Then every service's health check runs, and requests cross:
+health, ping, the HTTP examples of docs/deployment.md, and a demo recorded in simulation
+followed by a `grasp` for a novel object (into the demo store on the temporary `/data`).
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ from urllib.parse import urlsplit
 import numpy as np
 import pytest
 import zenoh
+from grasp_check import record_then_grasp
+from lensdff.distill.service import DistillSettings
 from lensdff.shared import messages as m
 from lensdff.shared.client import Client
 from lensdff.shared.codec import ENCODING_FRAME, ENCODING_JSON, decode
@@ -170,8 +174,8 @@ class ComposeProcesses:
 
 
 def requests_through_the_stack(client: Client) -> None:
-    """What a user does first with a fresh stack. The planner's `grasp` request belongs
-    here once the planner serves it (not yet: only health and ping today)."""
+    """What a user does first with a fresh stack: health and ping of every service, an
+    evaluator `scene`, then a demo recorded in simulation and a `grasp` of a novel object."""
     for service in SERVICES:
         health = client.request(service, "health", timeout_s=5)
         assert isinstance(health, m.Health) and health.service == service
@@ -188,6 +192,13 @@ def requests_through_the_stack(client: Client) -> None:
     )
     assert isinstance(reply, m.SceneReply)
     assert [item.name for item in reply.scene.objects] == ["soup can"]
+
+    started = time.monotonic()
+    outcome = record_then_grasp(client)
+    print(
+        f"demo + grasp through the stack: {time.monotonic() - started:.1f} s; grasp timings "
+        + ", ".join(f"{k} {v:.2f} s" for k, v in sorted(outcome.reply.timings_s.items()))
+    )
 
 
 # ---- the HTTP requests of docs/deployment.md, as the REST plugin would send them -----------
@@ -287,6 +298,9 @@ def test_the_compose_stack_runs_its_health_checks_and_answers(processes: Compose
     for env in envs.values():
         assert env["LENSDFF_PREFIX"] == prefix
         assert env["LENSDFF_HOME"] == str(processes.mounts["/data"])
+    # Distill's demo store lies on the (here temporary) `/data` mount, as in the container.
+    store = DistillSettings.from_env(env=envs["distill"]).data_dir
+    assert store.is_relative_to(processes.mounts["/data"]), store
     took = {name: processes.run_healthcheck(name, services[name], envs[name]) for name in services}
     print("health checks passed after", {n: f"{s:.1f} s" for n, s in took.items()})
 

@@ -22,6 +22,7 @@ import pytest
 import yaml
 import zenoh
 from lensdff.evaluator.config import TrialProtocol
+from lensdff.planner.optimize import PlannerConfig
 from lensdff.shared.config import ENV
 from lensdff.shared.keys import SERVICES
 
@@ -210,11 +211,20 @@ def service_environment(
 # ---- what the code reads ------------------------------------------------------------------
 def variables_the_code_reads() -> set[str]:
     """Every LENSDFF_* variable some config reads: the runtime's ENV table, the evaluator's
-    trial protocol, and every literal `LENSDFF_...` name in shared/ and services/ code."""
+    trial protocol (`LENSDFF_EVAL_<FIELD>`), the planner's scalar settings
+    (`LENSDFF_PLANNER_<FIELD>`, services/planner/service.py), and every literal
+    `LENSDFF_...` name in shared/ and services/ code (perception's LENSDFF_VL_BACKEND,
+    LENSDFF_DEVICE, ..., distill's LENSDFF_DATA_DIR, LENSDFF_DISTILL_BACKEND, ...)."""
     names = {f"LENSDFF_{name}" for name in ENV}
     names |= {"LENSDFF_EVAL_WORKERS"}
     names |= {
         f"LENSDFF_EVAL_{f.name.upper()}" for f in fields(TrialProtocol) if f.name != "buckets_s"
+    }
+    defaults = PlannerConfig()
+    names |= {
+        f"LENSDFF_PLANNER_{f.name.upper()}"
+        for f in fields(PlannerConfig)
+        if isinstance(getattr(defaults, f.name), (bool, int, float))
     }
     for source in [
         *REPO.joinpath("shared").rglob("*.py"),
@@ -316,6 +326,19 @@ def test_every_variable_compose_sets_is_read_by_the_services(
 def test_the_check_of_variables_catches_a_misspelling() -> None:
     read = variables_the_code_reads()
     assert {"LENSDFF_ZENOH_CONNECT", "LENSDFF_EVAL_HOLD_DURATION_S", "LENSDFF_HOME"} <= read
+    # Each service's own settings (perception, distill, planner, evaluator).
+    assert {
+        "LENSDFF_VL_BACKEND",
+        "LENSDFF_VL_WEIGHTS",
+        "LENSDFF_DEVICE",
+        "LENSDFF_SEGMENTER",
+        "LENSDFF_SELECT_THRESHOLD",
+        "LENSDFF_DATA_DIR",
+        "LENSDFF_DISTILL_BACKEND",
+        "LENSDFF_PLANNER_ITERATIONS",
+        "LENSDFF_PLANNER_USE_COLLISION",
+        "LENSDFF_EVAL_WORKERS",
+    } <= read
     assert "LENSDFF_ZENOH_CONECT" not in read and "LENSDFF_EVAL_HOLD_S" not in read
 
 
