@@ -2,7 +2,8 @@
 
 Router A ("the GPU host") has perception alone; router B ("the robot host") links to A and
 has distill, planner and evaluator. Each service knows only its own router's endpoint, so
-every request below between the two sides crosses the router link.
+every request below between the two sides crosses the router link, including the
+planner's calls to perception during a `grasp`.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import make_stack
+from deploy.grasp_check import record_then_grasp
 from lensdff.shared import messages as m
 from lensdff.shared.client import Client
 from lensdff.shared.errors import UnavailableError
@@ -46,6 +49,8 @@ def two_routers(tmp_path: Path) -> Iterator[TwoRouters]:
         port=free_port(),
         prefix=gpu_host.prefix,
         services=ROBOT_HOST_SERVICES,
+        # Distill's demo store is this test's own, never the user's.
+        env={"LENSDFF_DATA_DIR": str(tmp_path / "robot" / "data")},
     )
     robot_host.run_dir.mkdir(parents=True)
     router_b_log = robot_host.run_dir / "router-b.log"
@@ -88,9 +93,9 @@ def two_routers(tmp_path: Path) -> Iterator[TwoRouters]:
 
 
 def requests_across_the_link(robot_client: Client, gpu_client: Client) -> None:
-    """Requests that must cross the router link, from each side. The planner's `grasp`
-    request (robot side; it calls perception on the other side) belongs here once the
-    planner serves it (not yet: only health and ping today)."""
+    """Requests that must cross the router link, from each side, then the real use: a
+    demo recorded from the robot side (its views perceived on the GPU side) and a `grasp`
+    whose planner (router B) calls perception (router A)."""
     for client in (robot_client, gpu_client):
         for service in SERVICES:
             health = client.request(service, "health", timeout_s=5)
@@ -106,6 +111,18 @@ def requests_across_the_link(robot_client: Client, gpu_client: Client) -> None:
     )
     assert isinstance(reply, m.SceneReply)
     assert [item.name for item in reply.scene.objects] == ["soup can"]
+
+    started = time.monotonic()
+    outcome = record_then_grasp(robot_client)
+    timings = outcome.reply.timings_s
+    # "perception" is perception's own `total` (from its reply, across the link), which is
+    # shorter than the planner's whole call to it; had perception not answered, the
+    # grasp would have failed with `unavailable` naming perception.
+    assert 0 < timings["perception"] < timings["perception_call"], timings
+    print(
+        f"demo + grasp across the link: {time.monotonic() - started:.1f} s; grasp timings "
+        + ", ".join(f"{k} {v:.2f} s" for k, v in sorted(timings.items()))
+    )
 
 
 def test_services_on_two_linked_routers_reach_each_other(two_routers: TwoRouters) -> None:
