@@ -10,8 +10,11 @@ Verbs (contracts in `lensdff.shared.verbs`):
 
 Settings (flag, environment, default):
 - `--data-dir`, `LENSDFF_DATA_DIR`, `~/.lensdff/data`: where the store lives.
-- `--backend`, `LENSDFF_DISTILL_BACKEND`, the embedded backend's name: the only
-  vision-language backend whose demos and test clouds this service accepts.
+- `--backend`, `LENSDFF_DISTILL_BACKEND`, unset: if set, the only vision-language backend
+  whose demos this service stores. Either way a test cloud is only ever aligned with
+  demos of its own backend (features of different backends, or of the same network
+  retrained, live in different spaces: the embedded backend's name carries its weights'
+  digest).
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from lensdff.distill.domain import (
 from lensdff.distill.domain import FeatureField as DomainField
 from lensdff.distill.store import DemoRecord, DemoStore
 from lensdff.shared.config import RuntimeSettings
-from lensdff.shared.errors import BadRequestError
+from lensdff.shared.errors import BadRequestError, NotFoundError
 from lensdff.shared.grasping.features import Field, mean_grasp_feature
 from lensdff.shared.hand.grasp import grasp_from_pose_np, pose_from_grasp_np
 from lensdff.shared.messages import (
@@ -64,7 +67,7 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class DistillSettings:
     data_dir: Path
-    backend: str = MINILM_BACKEND
+    backend: str | None = None  # None: store demos of any backend
 
     @classmethod
     def from_env(
@@ -76,7 +79,7 @@ class DistillSettings:
             home = env.get("LENSDFF_HOME") or str(Path.home() / ".lensdff")
             data_dir = str(Path(home) / "data")
         backend = getattr(args, "backend", None) or env.get("LENSDFF_DISTILL_BACKEND")
-        return cls(Path(data_dir).expanduser(), backend or MINILM_BACKEND)
+        return cls(Path(data_dir).expanduser(), backend or None)
 
 
 def add_distill_arguments(parser: argparse.ArgumentParser) -> None:
@@ -116,8 +119,11 @@ def write_tau_file(path: Path, backend: str, tau: float) -> None:
 
 
 def tau_key(backend: str) -> str:
-    """CLIP backends are named `clip:<weights>`; they share the paper's CLIP tau."""
-    return "clip" if backend.startswith("clip:") else backend
+    """The tau table's key of a backend: CLIP backends (`clip:<weights>`) share the paper's
+    CLIP tau; the embedded one (`embedded-minilm-v1@<weights digest>`) its family's."""
+    if backend.startswith("clip:"):
+        return "clip"
+    return backend.split("@", 1)[0]
 
 
 def cloud_of(message: ObjectCloud) -> Cloud:
@@ -182,8 +188,8 @@ class DistillService(Service):
 
     def backends(self) -> dict[str, str]:
         return {
-            "vision_language": self.distill.backend,
-            "tau": f"{self.tau(self.distill.backend):g}",
+            "vision_language": self.distill.backend or "any",
+            "tau_default": f"{self.config.tau_for(MINILM_BACKEND):g}",
             "store": str(self.store.path),
         }
 
@@ -197,12 +203,13 @@ class DistillService(Service):
         if self._tau_cache is None or self._tau_cache[0] != mtime:
             self._tau_cache = (mtime, read_tau_file(self._tau_file))
         tuned = self._tau_cache[1]
-        if backend in tuned:
-            return tuned[backend]
+        for key in (backend, tau_key(backend)):
+            if key in tuned:
+                return tuned[key]
         return self.config.tau_for(tau_key(backend))
 
     def _check_backend(self, backend: str, what: str) -> None:
-        if backend != self.distill.backend:
+        if self.distill.backend is not None and backend != self.distill.backend:
             raise BadRequestError(
                 f"{what} were made by vision-language backend {backend!r} but this distill "
                 f"service works with {self.distill.backend!r}: their feature spaces differ"
@@ -279,7 +286,6 @@ class DistillService(Service):
 
     def field(self, request: FieldRequest) -> FieldReply:
         timings: dict[str, float] = {}
-        self._check_backend(request.backend, "the test features")
         started = time.perf_counter()
         test = fuse_views(
             [cloud_of(v) for v in request.test_views],
@@ -294,18 +300,36 @@ class DistillService(Service):
         if request.demo_id is not None:
             demo_id = request.demo_id
         else:
-            excluded = {
+            demos = self.store.list(primitive=request.primitive)
+            usable = {
                 d.demo_id
-                for name in request.exclude_objects
-                for d in self.store.list(object_name=name)
+                for d in demos
+                if d.backend == request.backend and d.object_name not in request.exclude_objects
             }
-            candidates = [
-                c for c in self.store.candidates(request.primitive) if c[0] not in excluded
-            ]
+            if not usable:
+                others = sorted({d.backend for d in demos} - {request.backend})
+                raise NotFoundError(
+                    f"no {request.primitive} demo recorded with vision-language backend "
+                    f"{request.backend!r}"
+                    + (
+                        f" (the store has {request.primitive} demos of {', '.join(others)}: "
+                        "their features live in another space; record the demos again)"
+                        if others
+                        else "; add or record one first"
+                    ),
+                    details={"primitive": request.primitive, "backend": request.backend},
+                )
+            candidates = [c for c in self.store.candidates(request.primitive) if c[0] in usable]
             ranking = retrieve(candidates, request.test_language_feature)
             demo_id = ranking.best
             scores = {r.demo_id: r.score for r in ranking.ranking}
-        record = self.store.get(demo_id, check_backend=True)
+        record = self.store.get(demo_id)
+        if record.backend != request.backend:
+            raise BadRequestError(
+                f"demo {demo_id!r} was recorded with vision-language backend "
+                f"{record.backend!r} but the test features come from {request.backend!r}: "
+                "their feature spaces differ"
+            )
         if record.primitive != request.primitive:
             raise BadRequestError(
                 f"demo {demo_id!r} is a {record.primitive} demo, not {request.primitive}"

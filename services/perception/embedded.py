@@ -20,6 +20,7 @@ version beside the state dict; anything missing, corrupt or mismatched raises
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
 from collections import OrderedDict
@@ -444,4 +445,8 @@ def load_embedded_backend(weights_path: Path | None = None, device: str = "cpu")
     path = Path(weights_path) if weights_path is not None else DEFAULT_WEIGHTS_PATH
     encoder, metadata = read_weights(path)
     log.info("embedded backend: %s (%s)", path, metadata.get("caption_version"))
-    return EmbeddedBackend(encoder, load_text_model(device), device=device, metadata=metadata)
+    backend = EmbeddedBackend(encoder, load_text_model(device), device=device, metadata=metadata)
+    # The name demos are stored under carries the weights' digest: features of retrained
+    # weights live in another space, and distill must not mix them with older demos.
+    backend.name = f"{BACKEND_NAME}@{hashlib.sha256(path.read_bytes()).hexdigest()[:8]}"
+    return backend

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from lensdff.shared.client import Client
 from lensdff.shared.errors import LensdffError
-from lensdff.shared.messages import DemoList, DemoListRequest
+from lensdff.shared.messages import DemoList, DemoListRequest, Health
 from lensdff.shared.pipeline.bench import (
     ALL_METHODS,
     METHODS,
@@ -44,9 +44,13 @@ def needed_primitives() -> set[str]:
 def ensure_demos(client: Client, *, full: bool, timeout_s: float = 120.0) -> list[str]:
     """Record the demos the benchmark needs that the store lacks; returns what was done."""
     listed = client.request("distill", "demos/list", DemoListRequest(), timeout_s=timeout_s)
-    assert isinstance(listed, DemoList)
-    have = {(d.object_name, d.primitive, d.prompt) for d in listed.demos}
-    have_primitives = {d.primitive for d in listed.demos}
+    perception = client.request("perception", "health", timeout_s=timeout_s)
+    assert isinstance(listed, DemoList) and isinstance(perception, Health)
+    # Only demos of the backend perception runs now are usable (retrained weights: new name).
+    backend = perception.backends.get("vision_language")
+    usable = [d for d in listed.demos if d.backend == backend]
+    have = {(d.object_name, d.primitive, d.prompt) for d in usable}
+    have_primitives = {d.primitive for d in usable}
     wanted: list[tuple[DemoScene, DemoSpec]] = []
     for scene, spec in demo_specs():
         if (spec.object_name, spec.primitive, spec.prompt) in have:
@@ -56,7 +60,7 @@ def ensure_demos(client: Client, *, full: bool, timeout_s: float = 120.0) -> lis
         wanted.append((scene, spec))
     notes = []
     if not wanted:
-        return [f"demo store holds {len(listed.demos)} demos; nothing to record"]
+        return [f"demo store holds {len(usable)} usable demos; nothing to record"]
     bar = tqdm(wanted, desc="recording demos", unit="demo")
     for scene_spec, spec in bar:
         if not full and spec.primitive in have_primitives:

@@ -134,13 +134,18 @@ def main(args: argparse.Namespace) -> int:
             for note in ensure_demos(client, full=True):
                 print(note, flush=True)
             health = client.request("distill", "health")
-            assert isinstance(health, Health)
+            perception = client.request("perception", "health")
+            assert isinstance(health, Health) and isinstance(perception, Health)
             outcomes = validate(client, args.grasps)
     finally:
         if started_here:
             stack.down()
-    backend = health.backends["vision_language"]
-    current = float(health.backends["tau"])
+    from lensdff.distill.domain import DistillConfig
+    from lensdff.distill.service import read_tau_file, tau_key
+
+    backend = tau_key(perception.backends["vision_language"])
+    path = Path(health.backends["store"]).parent / TAU_FILE
+    current = read_tau_file(path).get(backend, DistillConfig().tau_for(backend))
     print(f"{'object':<16} {'primitive':<12} {'s':>6} {'own':>5} {'fused':>6}")
     for o in outcomes:
         s = "" if o.similarity is None else f"{o.similarity:.3f}"
@@ -155,7 +160,6 @@ def main(args: argparse.Namespace) -> int:
     chosen = best_tau(curve, current)
     print(f"best tau for {backend}: {chosen:.2f} (was {current:.2f})")
     if not args.dry_run:
-        path = Path(health.backends["store"]).parent / TAU_FILE
         write_tau_file(path, backend, chosen)
         print(f"wrote {path}; distill uses it from the next request")
     print(f"tau={chosen:.2f} previous_tau={current:.2f} targets={len(outcomes)}")

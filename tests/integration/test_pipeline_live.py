@@ -115,7 +115,7 @@ def test_record_demo_then_grasp_a_novel_object(client: Client) -> None:
 
 def test_grasp_without_a_demo_of_the_primitive_is_not_found(client: Client) -> None:
     scene = scene_of(client, 2000, TEST_OBJECTS)
-    with pytest.raises(NotFoundError, match="no demo"):
+    with pytest.raises(NotFoundError, match="no lumbrical demo"):
         client.request(
             "planner",
             "grasp",

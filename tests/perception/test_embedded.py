@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -65,7 +66,7 @@ def view_rgb() -> np.ndarray:
 
 def test_backend_follows_the_contract(backend: EmbeddedBackend) -> None:
     assert isinstance(backend, VisionLanguageBackend)
-    assert backend.name == "embedded-minilm-v1"
+    assert re.fullmatch(r"embedded-minilm-v1@[0-9a-f]{8}", backend.name)
     assert backend.feature_dim == D
     assert backend.device == "cpu"
 

@@ -1,0 +1,83 @@
+"""The distill service's verbs called directly (no Zenoh): backends never mix."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from lensdff.distill.service import DistillService, DistillSettings, tau_key
+from lensdff.shared import messages as m
+from lensdff.shared.config import RuntimeSettings
+from lensdff.shared.errors import BadRequestError, NotFoundError
+
+D = 16
+
+
+def _cloud(rng: np.random.Generator, n: int = 400) -> m.ObjectCloud:
+    normals = rng.normal(size=(n, 3)).astype(np.float32)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    features = rng.normal(size=(n, D)).astype(np.float32)
+    features /= np.linalg.norm(features, axis=1, keepdims=True)
+    return m.ObjectCloud(
+        points_world=(0.04 * normals + [0.0, 0.0, 0.05]).astype(np.float32),
+        normals_world=normals,
+        colors_rgb=np.zeros((n, 3), np.uint8),
+        features=features.astype(np.float16),
+    )
+
+
+def _unit(rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=D).astype(np.float32)
+    return v / np.linalg.norm(v)
+
+
+def _add(service: DistillService, backend: str, rng: np.random.Generator) -> str:
+    T = np.eye(4)
+    T[:3, 3] = [0.0, -0.12, 0.05]
+    reply = service.add(
+        m.DemoAddRequest(
+            object_name="ball",
+            prompt="a ball",
+            primitive="tripod",
+            backend=backend,
+            language_feature=_unit(rng),
+            views=[_cloud(rng), _cloud(rng)],
+            grasp=m.Grasp(
+                primitive="tripod",
+                T_world_palm=T,
+                joints_pre_rad=np.zeros(15),
+                joints_target_rad=np.zeros(15),
+            ),
+        )
+    )
+    return reply.demo.demo_id
+
+
+@pytest.fixture
+def service(tmp_path: Path) -> DistillService:
+    return DistillService(RuntimeSettings(), DistillSettings(tmp_path))
+
+
+def test_field_uses_only_demos_of_the_requests_backend(service: DistillService) -> None:
+    rng = np.random.default_rng(0)
+    old = _add(service, "embedded-minilm-v1@00000000", rng)
+    new = _add(service, "embedded-minilm-v1@11111111", rng)
+    request = m.FieldRequest(
+        primitive="tripod",
+        backend="embedded-minilm-v1@11111111",
+        test_views=[_cloud(rng)],
+        test_language_feature=_unit(rng),
+    )
+    reply = service.field(request)
+    assert reply.demo.demo_id == new and set(reply.retrieval_scores) == {new}
+    assert reply.demo_field.scalars is not None and reply.demo_field.direction is not None
+    with pytest.raises(BadRequestError, match="feature spaces differ"):
+        service.field(request.model_copy(update={"demo_id": old}))
+    with pytest.raises(NotFoundError, match="record the demos again"):
+        service.field(request.model_copy(update={"backend": "clip:vit-b-16"}))
+
+
+def test_tau_keys_of_backend_families() -> None:
+    assert tau_key("clip:clip-vit-base-patch16") == "clip"
+    assert tau_key("embedded-minilm-v1@1a2b3c4d") == "embedded-minilm-v1"
