@@ -114,6 +114,47 @@ def grasp_pictures(
     return paths
 
 
+# The paper's simulation figures (held > 3 s) and this project's targets (issue tracker).
+PAPER_HELD3S = {"sampler": 0.025, "none": 0.0, "enhance": 0.342, "lensdff": 0.408}
+TARGET_LENSDFF_HELD3S = 0.60
+TARGET_RATIO_VS_SAMPLER = 10.0
+
+
+def findings(result: BenchmarkResult) -> list[str]:
+    """Plain statements of where the figures stand against the targets and the paper."""
+    held = {m: result.fraction(m, "3") for m in result.methods()}
+    lines = []
+    if "lensdff" in held:
+        verdict = "meets" if held["lensdff"] >= TARGET_LENSDFF_HELD3S else "does NOT meet"
+        lines.append(
+            f"LensDFF held > 3 s: {100 * held['lensdff']:.1f} % ({verdict} the target of "
+            f"{100 * TARGET_LENSDFF_HELD3S:.0f} %; paper {100 * PAPER_HELD3S['lensdff']:.1f} %)."
+        )
+        if "sampler" in held:
+            ratio = held["lensdff"] / held["sampler"] if held["sampler"] else float("inf")
+            verdict = "meets" if ratio >= TARGET_RATIO_VS_SAMPLER else "does NOT meet"
+            lines.append(
+                f"LensDFF / sampler: {ratio:.2f}x ({verdict} the target of "
+                f"{TARGET_RATIO_VS_SAMPLER:.0f}x); the sampler alone holds "
+                f"{100 * held['sampler']:.1f} % here against {100 * PAPER_HELD3S['sampler']:.1f} % "
+                "in the paper."
+            )
+    ladder = [m for m in ("none", "enhance", "lensdff") if m in held]
+    if len(ladder) == 3:
+        ordered = held["none"] < held["enhance"] < held["lensdff"]
+        figures = ", ".join(f"{m} {100 * held[m]:.1f} %" for m in ladder)
+        lines.append(
+            f"Alignment ablation ({figures}; paper 0 / 34.2 / 40.8 %): "
+            + ("ordered as in the paper." if ordered else "NOT strictly ordered as in the paper.")
+        )
+    for extra in ("lensdff_multiview", "lensdff_collision"):
+        if extra in held and "lensdff" in held:
+            lines.append(
+                f"{extra}: {100 * held[extra]:.1f} % against lensdff {100 * held['lensdff']:.1f} %."
+            )
+    return lines
+
+
 def write_report(
     result: BenchmarkResult, out_dir: Path, pictures: list[Path] | None = None
 ) -> Path:
@@ -128,6 +169,10 @@ def write_report(
         f"wall time {result.wall_s:.0f} s.",
         "",
         "![success](success.png)",
+        "",
+        "## Findings",
+        "",
+        *[f"- {line}" for line in findings(result)],
         "",
         "## Success (fraction of grasps held longer than each duration)",
         "",

@@ -117,3 +117,23 @@ def test_grasp_pictures_are_written_for_the_best_grasps(tmp_path: Path) -> None:
     (picture,) = grasp_pictures(result, tmp_path)
     assert picture.exists() and picture.stat().st_size > 5000
     assert "grasp-3-soup_can" in write_report(result, tmp_path, [picture]).read_text()
+
+
+def test_findings_say_plainly_what_is_not_met() -> None:
+    from lensdff.shared.pipeline.report import findings
+
+    result = BenchmarkResult(
+        outcomes=[
+            _outcome("sampler", 0, [3.0, 0.0, 0.0, 0.0]),
+            _outcome("none", 0, [0.0, 0.0, 0.0, 0.0]),
+            _outcome("enhance", 0, [0.0, 0.0, 0.0, 0.0]),
+            _outcome("lensdff", 0, [3.0, 3.0, 0.0, 0.0]),
+        ],
+        layouts=[0],
+        num_grasps=4,
+        wall_s=1.0,
+    )
+    text = "\n".join(findings(result))
+    assert "50.0 % (does NOT meet the target of 60 %" in text
+    assert "2.00x (does NOT meet the target of 10x)" in text
+    assert "NOT strictly ordered" in text
