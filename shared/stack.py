@@ -43,6 +43,16 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
+def port_in_use(port: int) -> bool:
+    """Whether something already listens on loopback `port` (another stack's router?)."""
+    with socket.socket() as sock:
+        try:
+            sock.bind(("127.0.0.1", port))
+        except OSError:
+            return True
+    return False
+
+
 def _command(name: str, endpoint: str) -> list[str]:
     if name == ROUTER:
         return [sys.executable, "-m", "lensdff.shared.router", "--listen", endpoint]
@@ -110,6 +120,12 @@ class LocalStack:
         running = [p.name for p in self.processes.values() if p.alive()]
         if running:
             raise RuntimeError(f"stack in {self.run_dir} already runs {', '.join(running)}")
+        if port_in_use(self.port):
+            # The services would join whatever listens there and mix with its services.
+            raise UnavailableError(
+                f"port {self.port} is already in use (another stack's router? "
+                "`lensdff stack status`, or choose another with --port)"
+            )
         self.start(ROUTER)
         self._wait_port(timeout_s=15.0)
         for service in self.services:

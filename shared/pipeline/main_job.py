@@ -30,7 +30,7 @@ from lensdff.shared.pipeline.bench import (
 from lensdff.shared.pipeline.plan import TEST_SCENES, DemoScene, DemoSpec, demo_specs
 from lensdff.shared.pipeline.record import NoHoldingGraspError, record_demo, scene_of
 from lensdff.shared.pipeline.report import grasp_pictures, success_table, write_report
-from lensdff.shared.stack import LocalStack, default_run_dir
+from lensdff.shared.stack import LocalStack, default_run_dir, free_port, port_in_use
 from tqdm import tqdm
 
 QUICK_METHODS = ("sampler", "lensdff")
@@ -138,7 +138,10 @@ def _stack_for(run_dir: Path) -> tuple[LocalStack, bool]:
         and all(p.alive() for p in existing.processes.values())
     ):
         return existing, False
+    # The default port unless something else holds it (another stack): then any free one.
     stack = LocalStack(run_dir=run_dir)
+    if port_in_use(stack.port):
+        stack = LocalStack(run_dir=run_dir, port=free_port())
     print(f"starting the local stack (router on {stack.endpoint} + 4 services) ...", flush=True)
     started = time.monotonic()
     try:

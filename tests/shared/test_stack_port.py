@@ -1,0 +1,23 @@
+"""The local stack refuses a router port that something else holds."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import pytest
+from lensdff.shared.errors import UnavailableError
+from lensdff.shared.stack import LocalStack, port_in_use
+
+
+def test_a_taken_port_is_refused_before_anything_starts(tmp_path: Path) -> None:
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        assert port_in_use(port)
+        stack = LocalStack(run_dir=tmp_path, port=port)
+        with pytest.raises(UnavailableError, match=f"port {port} is already in use"):
+            stack.up(timeout_s=5)
+        assert not stack.processes  # no router, no services joined someone else's router
+    assert not port_in_use(port)
