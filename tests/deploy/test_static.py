@@ -430,6 +430,8 @@ def test_router_configs_parse_with_zenoh_itself(path: Path) -> None:
     assert json.loads(config.get_json("mode")) == "router"
     assert json.loads(config.get_json("scouting/multicast/enabled")) is False
     assert json.loads(config.get_json("adminspace/enabled")) is True
+    # Shared memory off (zenoh's default is on): see router.json5 and docs/deployment.md.
+    assert json.loads(config.get_json("transport/shared_memory/enabled")) is False
 
 
 def test_the_tls_override_makes_every_client_use_tls_and_a_password(
