@@ -159,3 +159,83 @@ def test_benchmark_runs_a_scene_and_writes_the_report(client: Client, tmp_path) 
     pictures = grasp_pictures(result, tmp_path)
     report = write_report(result, tmp_path, pictures).read_text()
     assert "| lensdff |" in report and 1 <= len(pictures) <= 3
+
+
+def _cli(stack: LocalStack, *args: str, timeout_s: float = 300):  # type: ignore[no-untyped-def]
+    import os
+    import subprocess
+    import sys
+
+    from lensdff.shared.stack import stack_env
+
+    return subprocess.run(
+        [sys.executable, "-m", "lensdff.shared.cli", *args],
+        env={**os.environ, **stack_env(stack)},
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
+
+
+def test_demo_add_from_a_folder_of_views(client: Client, stack: LocalStack, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from PIL import Image
+
+    scene = scene_of(client, 1001, ["apple"])
+    views = _views(client, scene, "apple", view_set="demo")
+    folder = tmp_path / "apple-demo"
+    for index, view in enumerate(views):
+        view_dir = folder / f"view_{index}"
+        view_dir.mkdir(parents=True)
+        Image.fromarray(view.rgb).save(view_dir / "rgb.png")
+        np.save(view_dir / "depth.npy", view.depth_m)
+        (view_dir / "camera.json").write_text(
+            json.dumps({"K": view.K.tolist(), "T_world_camera": view.T_world_camera.tolist()})
+        )
+    apple = scene.objects[0].T_world_object[:3, 3]
+    palm = np.eye(4)
+    palm[:3, :3] = [[0, 0, -1], [0, 1, 0], [1, 0, 0]]  # x down onto the apple, z along +x
+    palm[:3, 3] = apple + [-0.07, 0.0, 0.12]
+    (folder / "demo.json").write_text(
+        json.dumps(
+            {
+                "object_name": "apple",
+                "prompt": "an apple",
+                "primitive": "tripod",
+                "grasp": {"T_world_palm": palm.tolist(), "joints_target_rad": [0.3] * 15},
+            }
+        )
+    )
+    added = _cli(stack, "demo", "add", str(folder))
+    assert added.returncode == 0, added.stdout + added.stderr
+    demo_id = added.stdout.strip().splitlines()[-1].removeprefix("added ")
+    listed = _cli(stack, "demo", "list", "--primitive", "tripod")
+    assert demo_id in listed.stdout and "an apple" in listed.stdout
+    (folder / "demo.json").write_text('{"object_name": "apple", "prompt": "an apple"}')
+    refused = _cli(stack, "demo", "add", str(folder))
+    assert refused.returncode != 0 and "lacks 'primitive'" in refused.stderr
+
+
+def test_grasp_command_evaluates_and_draws_the_best(stack: LocalStack, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    picture = tmp_path / "best.png"
+    run = _cli(
+        stack,
+        "grasp",
+        "--scene",
+        "2000",
+        "--objects",
+        ",".join(TEST_OBJECTS),
+        "--target",
+        "soup can",
+        "--prompt",
+        "the soup can",
+        "--primitive",
+        "cylindrical",
+        "--num-grasps",
+        "3",
+        "--evaluate",
+        "--render",
+        str(picture),
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert run.stdout.count("held ") == 3 and "optimisation" in run.stdout
+    assert picture.stat().st_size > 5000
