@@ -57,13 +57,17 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenes", type=int, default=30, help="held-out scenes (seeds 1..N)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument(
+        "--threshold", type=float, default=DEFAULT_THRESHOLDS["embedded"], help="not-found below"
+    )
     args = parser.parse_args(argv)
     assert args.scenes < TRAINING_SEED_MIN
     torch.set_num_threads(args.threads)
     backend = load_embedded_backend()
-    threshold = DEFAULT_THRESHOLDS["embedded"]
+    threshold = args.threshold
     library = default_library()
     hits = {"named": [], "paraphrase": []}
+    not_found = {"named": 0, "paraphrase": 0}
     view_ms: list[float] = []
     stages: dict[str, list[float]] = {}
     for seed in tqdm(range(1, args.scenes + 1), desc="held-out scenes", unit="scene"):
@@ -101,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
                             )
                         except NotFoundError:
                             hits[kind].append(False)
+                            not_found[kind] += 1
                             continue
                         hits[kind].append(iou(found.mask, truth) >= IOU_HIT)
                         if kind == "named" and text.startswith("the "):
@@ -110,8 +115,14 @@ def main(argv: list[str] | None = None) -> int:
     parts = evaluate_backend(backend, [], PART_SEEDS, show_progress=True)
     named = float(np.mean(hits["named"])) if hits["named"] else 0.0
     paraphrase = float(np.mean(hits["paraphrase"])) if hits["paraphrase"] else 0.0
-    print(f"named-prompt selection:      {100 * named:.1f} % of {len(hits['named'])} prompts")
-    print(f"paraphrase selection:        {100 * paraphrase:.1f} % of {len(hits['paraphrase'])}")
+    print(
+        f"named-prompt selection:      {100 * named:.1f} % of {len(hits['named'])} prompts "
+        f"({not_found['named']} not found at threshold {threshold})"
+    )
+    print(
+        f"paraphrase selection:        {100 * paraphrase:.1f} % of {len(hits['paraphrase'])} "
+        f"({not_found['paraphrase']} not found)"
+    )
     print(
         f"part awareness:              {100 * parts['part_handle']:.1f} % of "
         f"{parts['part_trials']} objects {parts['part_by_category']}"

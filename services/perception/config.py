@@ -22,9 +22,16 @@ BACKENDS = ("embedded", "clip")
 
 # Below this cosine between the best cluster's pooled feature and the prompt, the object
 # counts as not seen in the view (`not_found`, so the caller takes the next view). Each
-# backend's features have their own scale of similarities; measured in
-# benchmarks/perception.py and services/perception/MODEL_CARD.md.
-DEFAULT_THRESHOLDS = {"embedded": 0.2, "clip": 0.15}
+# backend's features have their own scale of similarities. Embedded, measured on held-out
+# scenes (benchmarks/perception.py, 30 scenes; 60 prompts naming an absent object):
+#   threshold  named found  paraphrase found  absent object accepted
+#   0.10       97.2 %       93.8 %            50 %
+#   0.15       96.6 %       85.9 %            35 %
+#   0.20       96.6 %       68.8 %            22 %
+# 0.15 keeps paraphrases above the 75 % target; absent objects are often still "found"
+# (the best cluster of a view always resembles some prompt), so a wrong view is not
+# reliably skipped. CLIP's value is unmeasured (no weights here).
+DEFAULT_THRESHOLDS = {"embedded": 0.15, "clip": 0.15}
 
 _SETTINGS = {
     # name -> (flag, environment variable, help)
