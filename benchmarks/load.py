@@ -17,7 +17,9 @@ mixed) with a timeout. Every request is classified from its raw Zenoh replies:
 
 Peak RSS of each process is sampled with psutil every --sample-s in a thread; memory
 before (after the warm-up requests) and after the run (after --settle-s) gives the growth.
-The last line is machine-readable:
+`--router-shared-memory on` starts the router with Zenoh shared memory as before the fix
+of issue 9 (each new client session's 16 MiB SHM pool then stays mapped in the router and
+the planner: see `lensdff.shared.router`), to compare. The last line is machine-readable:
 `requests=… answered=… busy=… lost=… duplicated=… p50_ms=… p95_ms=… p99_ms=… mem_growth_pct=…`
 
     .venv/bin/python benchmarks/load.py                    # 8 clients x 25 requests
@@ -55,6 +57,7 @@ from lensdff.shared.messages import (
     ObserveRequest,
 )
 from lensdff.shared.pipeline.record import NoHoldingGraspError, record_demo, scene_of
+from lensdff.shared.router import SHARED_MEMORY_ENV
 from lensdff.shared.stack import LocalStack, free_port
 
 
@@ -220,6 +223,12 @@ def main(argv: list[str] | None = None) -> int:
         "--rounds", type=int, default=1, help="repeat the whole load (RSS printed per round)"
     )
     parser.add_argument("--keep", action="store_true", help="leave the run folder in place")
+    parser.add_argument(
+        "--router-shared-memory",
+        choices=("on", "off"),
+        default="off",
+        help="the router's Zenoh shared memory (on: as before issue 9's fix, to compare)",
+    )
     args = parser.parse_args(argv)
     config = LoadConfig()
 
@@ -229,7 +238,10 @@ def main(argv: list[str] | None = None) -> int:
         run_dir=run_dir,
         port=free_port(),
         prefix=f"load-{uuid.uuid4().hex[:8]}",
-        env={"LENSDFF_DATA_DIR": str(data_dir)},
+        env={
+            "LENSDFF_DATA_DIR": str(data_dir),
+            SHARED_MEMORY_ENV: args.router_shared_memory,
+        },
     )
     print(f"stack in {run_dir}, demo store {data_dir}", flush=True)
     t0 = time.monotonic()
@@ -322,7 +334,11 @@ def main(argv: list[str] | None = None) -> int:
             time.sleep(args.settle_s)
             per_round.append(sampler.rss())
             total = sum(v for k, v in per_round[-1].items() if k != "router")
-            print(f"round {round_index + 1}: services' RSS {total / 2**20:.0f} MiB", flush=True)
+            each = ", ".join(f"{k} {v / 2**20:.0f}" for k, v in per_round[-1].items())
+            print(
+                f"round {round_index + 1}: services' RSS {total / 2**20:.0f} MiB ({each} MiB)",
+                flush=True,
+            )
         after = per_round[-1]
         sampler.stop()
     finally:
