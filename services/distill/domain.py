@@ -63,14 +63,15 @@ _TAU_BY_BACKEND: Mapping[str, float] = MappingProxyType(
     {
         # Paper, Sec. III-B: tau = 0.63 for CLIP text features, tuned in simulation.
         CLIP_BACKEND: 0.63,
-        # PROVISIONAL, not tuned on grasp success. Chosen from all-MiniLM-L6-v2 cosines of
-        # 16 prompt pairs (measured when this was written): same object, other colour or
-        # wording 0.62-0.84 ("a white mug"/"a red mug" 0.75, "a soda can"/"a tin can" 0.62,
-        # "a teddy bear"/"a toy bear" 0.84); different categories 0.31-0.50 ("a mug"/"a can"
-        # 0.38, "a white mug"/"a white bowl" 0.50), with outliers "a white mug"/"a blue cup"
-        # 0.54 and "a drill"/"a hammer" 0.63. 0.6 separates the two groups best. Replace it
-        # with a value tuned by grasp success in simulation, as the paper did for CLIP.
-        MINILM_BACKEND: 0.60,
+        # Tuned by grasp success in simulation as the paper did for CLIP (`lensdff tune tau`,
+        # 21 validation targets on the demo objects, each grasped with the demos of the
+        # other objects, 10 grasps per branch). Held > 3 s with each side's own language
+        # vector: 2 of 210 grasps; with the fused vector: 78 of 210. Success by tau: 1.0 %
+        # up to 0.15, 7.6 % at 0.30, 27.1 % at 0.40, 34.3 % at 0.50-0.60, 37.1 % from
+        # 0.65 (every validation pair then fuses; its s ranged 0.18-0.63). 0.65 is the
+        # smallest tau of the best success. Before tuning it was 0.60, from MiniLM cosines
+        # of prompt pairs (same object reworded 0.62-0.84, different objects 0.31-0.50).
+        MINILM_BACKEND: 0.65,
     }
 )
 
