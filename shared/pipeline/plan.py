@@ -56,6 +56,8 @@ DEMO_SCENES: tuple[DemoScene, ...] = (
             DemoSpec("mug", "pinch", "the handle of a mug"),
             DemoSpec("water bottle", "cylindrical", "a water bottle"),
             DemoSpec("water bottle", "tripod", "a water bottle"),
+            DemoSpec("mug", "tripod", "a mug"),
+            DemoSpec("water bottle", "pinch", "a water bottle"),
         ),
     ),
     DemoScene(
@@ -66,6 +68,8 @@ DEMO_SCENES: tuple[DemoScene, ...] = (
             DemoSpec("cracker box", "cylindrical", "a cracker box"),
             DemoSpec("apple", "tripod", "an apple"),
             DemoSpec("apple", "pinch", "an apple"),
+            DemoSpec("cracker box", "pinch", "a cracker box"),
+            DemoSpec("apple", "cylindrical", "an apple"),
         ),
     ),
     DemoScene(
@@ -76,6 +80,7 @@ DEMO_SCENES: tuple[DemoScene, ...] = (
             DemoSpec("hammer", "cylindrical", "the handle of a hammer"),
             DemoSpec("banana", "pinch", "a banana"),
             DemoSpec("banana", "cylindrical", "a banana"),
+            DemoSpec("banana", "tripod", "a banana"),
         ),
     ),
     DemoScene(
@@ -84,6 +89,7 @@ DEMO_SCENES: tuple[DemoScene, ...] = (
         (
             DemoSpec("bowl", "lumbrical", "a bowl"),
             DemoSpec("bowl", "pinch", "a bowl"),
+            DemoSpec("bowl", "tripod", "a bowl"),
             DemoSpec("gum package", "pinch", "a gum package"),
             DemoSpec("gum package", "lumbrical", "a gum package"),
         ),
@@ -94,6 +100,8 @@ DEMO_SCENES: tuple[DemoScene, ...] = (
         (
             DemoSpec("pitcher", "hook", "the handle of a pitcher"),
             DemoSpec("pitcher", "cylindrical", "a pitcher"),
+            DemoSpec("pitcher", "pinch", "the handle of a pitcher"),
+            DemoSpec("pitcher", "lumbrical", "a pitcher"),
             DemoSpec("spatula", "pinch", "a spatula"),
             DemoSpec("spatula", "cylindrical", "the handle of a spatula"),
         ),
