@@ -374,6 +374,8 @@ class FieldRequest(Message):
     tau: float | None = Field(default=None, ge=-1, le=1)  # Eq. 2 threshold; None: configured
     # Retrieval skips demos of these objects (validation of tau on demo objects).
     exclude_objects: list[ObjectName] = Field(default_factory=list, max_length=64)
+    # Ablation: use only the points of this one demo view (single-view demo).
+    demo_view: int | None = Field(default=None, ge=0, le=31)
 
 
 class FieldReply(Message):
@@ -429,6 +431,7 @@ class GraspRequest(Message):
     # planner's setting).
     fuse_views: bool = False
     collision: bool | None = None
+    demo_view: int | None = Field(default=None, ge=0, le=31)  # single-view demo ablation
 
 
 class GraspReply(Message):

@@ -126,6 +126,25 @@ def tau_key(backend: str) -> str:
     return backend.split("@", 1)[0]
 
 
+def single_view(cloud: Cloud, view: int, demo_id: str) -> Cloud:
+    """The points of a fused demo cloud that came from one of its views (ablation)."""
+    if cloud.view_index is None:
+        raise BadRequestError(f"demo {demo_id!r} does not record which view each point came from")
+    keep = np.asarray(cloud.view_index) == view
+    if not keep.any():
+        raise BadRequestError(
+            f"demo {demo_id!r} has no points from view {view} "
+            f"(views {sorted(set(np.asarray(cloud.view_index).tolist()))})"
+        )
+    return Cloud(
+        points_world=cloud.points_world[keep],
+        normals_world=cloud.normals_world[keep],
+        colors_rgb=cloud.colors_rgb[keep],
+        features=cloud.features[keep],
+        view_index=np.asarray(cloud.view_index)[keep],
+    )
+
+
 def cloud_of(message: ObjectCloud) -> Cloud:
     return Cloud(
         points_world=message.points_world,
@@ -335,9 +354,12 @@ class DistillService(Service):
                 f"demo {demo_id!r} is a {record.primitive} demo, not {request.primitive}"
             )
         timings["retrieve"] = time.perf_counter() - t0
+        demo_cloud = record.cloud()
+        if request.demo_view is not None:
+            demo_cloud = single_view(demo_cloud, request.demo_view, demo_id)
         t0 = time.perf_counter()
         pair = align(
-            record.cloud(),
+            demo_cloud,
             record.language_feature,
             test,
             request.test_language_feature,

@@ -202,6 +202,7 @@ class PlannerService(Service):
                 voxel_m=TEST_VOXEL_M,
                 tau=request.tau,
                 exclude_objects=request.exclude_objects,
+                demo_view=request.demo_view,
             ),
         )
         assert isinstance(field, FieldReply)

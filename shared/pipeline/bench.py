@@ -35,8 +35,9 @@ from lensdff.shared.pipeline.record import scene_of
 
 METHODS: tuple[str, ...] = ("sampler", "none", "enhance", "lensdff")
 # Beyond the alignment ablations: multi-view test clouds (every test view that shows the
-# target, fused) and the planner's collision penalty (hand below the table plane).
-ABLATIONS: tuple[str, ...] = ("lensdff_multiview", "lensdff_collision")
+# target, fused), single-view demos (the points of the demo's first view only) and the
+# planner's collision penalty (hand below the table plane).
+ABLATIONS: tuple[str, ...] = ("lensdff_multiview", "lensdff_single_view_demo", "lensdff_collision")
 ALL_METHODS: tuple[str, ...] = METHODS + ABLATIONS
 BUCKETS: tuple[str, ...] = ("3", "2", "1", "0")
 
@@ -158,6 +159,7 @@ def run_target(
                 sampler_only=method == "sampler",
                 fuse_views=method == "lensdff_multiview",
                 collision=True if method == "lensdff_collision" else None,
+                demo_view=0 if method == "lensdff_single_view_demo" else None,
             ),
             timeout_s=timeout_s,
         )

@@ -147,7 +147,7 @@ def findings(result: BenchmarkResult) -> list[str]:
             f"Alignment ablation ({figures}; paper 0 / 34.2 / 40.8 %): "
             + ("ordered as in the paper." if ordered else "NOT strictly ordered as in the paper.")
         )
-    for extra in ("lensdff_multiview", "lensdff_collision"):
+    for extra in ("lensdff_multiview", "lensdff_single_view_demo", "lensdff_collision"):
         if extra in held and "lensdff" in held:
             lines.append(
                 f"{extra}: {100 * held[extra]:.1f} % against lensdff {100 * held['lensdff']:.1f} %."

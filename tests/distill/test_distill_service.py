@@ -81,3 +81,19 @@ def test_field_uses_only_demos_of_the_requests_backend(service: DistillService) 
 def test_tau_keys_of_backend_families() -> None:
     assert tau_key("clip:clip-vit-base-patch16") == "clip"
     assert tau_key("embedded-minilm-v1@1a2b3c4d") == "embedded-minilm-v1"
+
+
+def test_a_single_view_of_the_demo_can_be_used(service: DistillService) -> None:
+    rng = np.random.default_rng(1)
+    demo_id = _add(service, "embedded-minilm-v1@22222222", rng)
+    request = m.FieldRequest(
+        primitive="tripod",
+        backend="embedded-minilm-v1@22222222",
+        test_views=[_cloud(rng)],
+        test_language_feature=_unit(rng),
+    )
+    fused = service.field(request)
+    first = service.field(request.model_copy(update={"demo_view": 0}))
+    assert 0 < len(first.demo_field.points_world) < len(fused.demo_field.points_world)
+    with pytest.raises(BadRequestError, match="no points from view 5"):
+        service.field(request.model_copy(update={"demo_id": demo_id, "demo_view": 5}))
