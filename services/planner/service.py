@@ -232,28 +232,38 @@ class PlannerService(Service):
         )
 
     # ---- steps -----------------------------------------------------------------------
+    def _perceive_view(
+        self, request: GraspRequest, index: int, skipped: list[str]
+    ) -> PerceiveReply | None:
+        """Perception on view `index`; None (and a note in `skipped`) if not found there."""
+        try:
+            reply = self._call(
+                "perception",
+                "observe",
+                PerceiveRequest(
+                    observation=request.observations[index],
+                    prompt=request.prompt,
+                    voxel_m=TEST_VOXEL_M,
+                ),
+            )
+        except NotFoundError as error:
+            skipped.append(f"view {index}: {error.message}")
+            return None
+        assert isinstance(reply, PerceiveReply)
+        return reply
+
     def _perceive(
         self, request: GraspRequest, timings: dict[str, float]
     ) -> tuple[PerceiveReply, int, list[str]]:
+        """The first view, in order, that shows the prompted object."""
         skipped: list[str] = []
         t0 = time.perf_counter()
-        for index, view in enumerate(request.observations):
-            try:
-                reply = self._call(
-                    "perception",
-                    "observe",
-                    PerceiveRequest(observation=view, prompt=request.prompt, voxel_m=TEST_VOXEL_M),
-                )
-            except NotFoundError as error:
-                skipped.append(f"view {index}: {error.message}")
-                continue
-            assert isinstance(reply, PerceiveReply)
-            timings["perception_call"] = time.perf_counter() - t0
-            timings["perception"] = (
-                sum(v for k, v in reply.timings_s.items() if k == "total")
-                or timings["perception_call"]
-            )
-            return reply, index, skipped
+        for index in range(len(request.observations)):
+            reply = self._perceive_view(request, index, skipped)
+            if reply is not None:
+                timings["perception_call"] = time.perf_counter() - t0
+                timings["perception"] = reply.timings_s.get("total", timings["perception_call"])
+                return reply, index, skipped
         raise NotFoundError(
             f"perception found {request.prompt!r} in none of the {len(request.observations)} views",
             details={"views": skipped},
@@ -263,24 +273,11 @@ class PlannerService(Service):
         self, request: GraspRequest, first: int, skipped: list[str]
     ) -> list[ObjectCloud]:
         """The object in every view after `first` that shows it (multi-view test)."""
-        clouds = []
-        for index in range(first + 1, len(request.observations)):
-            try:
-                reply = self._call(
-                    "perception",
-                    "observe",
-                    PerceiveRequest(
-                        observation=request.observations[index],
-                        prompt=request.prompt,
-                        voxel_m=TEST_VOXEL_M,
-                    ),
-                )
-            except NotFoundError as error:
-                skipped.append(f"view {index}: {error.message}")
-                continue
-            assert isinstance(reply, PerceiveReply)
-            clouds.append(reply.cloud)
-        return clouds
+        replies = [
+            self._perceive_view(request, index, skipped)
+            for index in range(first + 1, len(request.observations))
+        ]
+        return [reply.cloud for reply in replies if reply is not None]
 
     def _call(self, service: str, verb: str, message):  # type: ignore[no-untyped-def]
         try:

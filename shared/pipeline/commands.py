@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from lensdff.shared.client import Client
 from lensdff.shared.config import runtime_settings
-from lensdff.shared.errors import BadRequestError, NotFoundError
+from lensdff.shared.errors import BadRequestError
 from lensdff.shared.messages import (
     PRIMITIVES,
     DemoAddReply,
@@ -42,10 +42,14 @@ from lensdff.shared.messages import (
     ObserveReply,
     ObserveRequest,
     PerceiveReply,
-    PerceiveRequest,
     Scene,
 )
-from lensdff.shared.pipeline.record import RecordSettings, record_demo, scene_of
+from lensdff.shared.pipeline.record import (
+    RecordSettings,
+    perceive_each,
+    record_demo,
+    scene_of,
+)
 
 MAX_VIEWS = 32
 
@@ -121,23 +125,17 @@ def demo_add(client: Client, folder: Path, timeout_s: float) -> DemoAddReply:
     views = sorted(p for p in folder.iterdir() if p.is_dir() and p.name.startswith("view_"))
     if not views or len(views) > MAX_VIEWS:
         raise BadRequestError(f"{folder} needs 1-{MAX_VIEWS} view_* folders, has {len(views)}")
-    perceived: list[PerceiveReply] = []
-    for view in views:
-        try:
-            reply = client.request(
-                "perception",
-                "observe",
-                PerceiveRequest(observation=read_view(view), prompt=meta["prompt"]),
-                timeout_s=timeout_s,
-            )
-        except NotFoundError as error:
-            print(f"{view.name}: skipped ({error.message})")
-            continue
-        assert isinstance(reply, PerceiveReply)
-        print(f"{view.name}: {len(reply.cloud.points_world)} points, score {reply.score:.3f}")
-        perceived.append(reply)
-    if not perceived:
-        raise NotFoundError(f"perception found {meta['prompt']!r} in none of the views")
+
+    def show(index: int, reply: PerceiveReply | None, problem: str) -> None:
+        name = views[index].name
+        if reply is None:
+            print(f"{name}: skipped ({problem})")
+        else:
+            print(f"{name}: {len(reply.cloud.points_world)} points, score {reply.score:.3f}")
+
+    perceived = perceive_each(
+        client, [read_view(v) for v in views], meta["prompt"], timeout_s=timeout_s, report=show
+    )
     added = client.request(
         "distill",
         "demos/add",

@@ -22,6 +22,7 @@ from lensdff.shared.messages import (
     EvaluateRequest,
     GraspReply,
     ObjectCloud,
+    Observation,
     ObserveReply,
     ObserveRequest,
     PerceiveReply,
@@ -70,6 +71,39 @@ def scene_of(
     return reply.scene
 
 
+def perceive_each(
+    client: Client,
+    observations: list[Observation],
+    prompt: str,
+    *,
+    timeout_s: float = 60.0,
+    voxel_m: float | None = RecordSettings.view_voxel_m,
+    report: Callable[[int, PerceiveReply | None, str], None] | None = None,
+) -> list[PerceiveReply]:
+    """Each view perceived with `prompt`; views where it is not found are skipped (and
+    reported); NotFoundError when it is in none of them."""
+    perceived = []
+    for index, view in enumerate(observations):
+        try:
+            reply = client.request(
+                "perception",
+                "observe",
+                PerceiveRequest(observation=view, prompt=prompt, voxel_m=voxel_m),
+                timeout_s=timeout_s,
+            )
+        except NotFoundError as error:
+            if report is not None:
+                report(index, None, error.message)
+            continue
+        assert isinstance(reply, PerceiveReply)
+        if report is not None:
+            report(index, reply, "")
+        perceived.append(reply)
+    if not perceived:
+        raise NotFoundError(f"perception found {prompt!r} in none of the {len(observations)} views")
+    return perceived
+
+
 def perceive_views(
     client: Client,
     scene: Scene,
@@ -86,23 +120,14 @@ def perceive_views(
         timeout_s=timeout_s,
     )
     assert isinstance(observed, ObserveReply)
-    perceived = []
-    for index, view in enumerate(observed.observations):
-        try:
-            reply = client.request(
-                "perception",
-                "observe",
-                PerceiveRequest(observation=view, prompt=prompt, voxel_m=voxel_m),
-                timeout_s=timeout_s,
-            )
-        except NotFoundError as error:
-            log.warning("demo view %d of %s: %s", index, target, error.message)
-            continue
-        assert isinstance(reply, PerceiveReply)
-        perceived.append(reply)
-    if not perceived:
-        raise NotFoundError(f"perception found {prompt!r} in none of the demo views of {target}")
-    return perceived
+
+    def warn(index: int, reply: PerceiveReply | None, problem: str) -> None:
+        if reply is None:
+            log.warning("demo view %d of %s: %s", index, target, problem)
+
+    return perceive_each(
+        client, observed.observations, prompt, timeout_s=timeout_s, voxel_m=voxel_m, report=warn
+    )
 
 
 def _fused_points(clouds: list[ObjectCloud]) -> tuple[np.ndarray, np.ndarray]:
