@@ -6,6 +6,11 @@ expected is a clear error, not a quiet copy), the shape dimension by dimension (
 fixed, a name such as "N" is free, and the same name inside one array must agree), and
 `finite=True` rejects NaN and inf. Arrays never travel as JSON lists: the wire codec
 (`codec.py`) lifts them out of the message and ships their raw bytes.
+
+The codec does that through pydantic's serialisation and validation context: under
+`WIRE_ARRAYS` it holds a list; serialising an array field appends the array there and
+writes `{"$array": i}` in its place, and validating `{"$array": i}` takes array i from it.
+Without that context an array field serialises to the array itself.
 """
 
 from __future__ import annotations
@@ -35,6 +40,8 @@ WIRE_DTYPES: dict[str, str] = {
     "float64": "<f8",
 }
 MAX_NDIM = 8
+# The context key under which the codec passes a frame's array table (see the docstring).
+WIRE_ARRAYS = "lensdff_wire_arrays"
 
 
 def format_shape(shape: tuple[Dim, ...]) -> str:
@@ -52,6 +59,19 @@ class ArraySpec:
     def describe(self) -> str:
         finite = ", finite" if self.finite else ""
         return f"{self.dtype} array of shape {format_shape(self.shape)}{finite}"
+
+    def _validate(self, value: Any, info: core_schema.ValidationInfo) -> np.ndarray:
+        if isinstance(value, dict) and info.context and WIRE_ARRAYS in info.context:
+            value = _array_reference(value, info.context[WIRE_ARRAYS])
+        return self.check(value)
+
+    @staticmethod
+    def _serialize(array: np.ndarray, info: core_schema.SerializationInfo) -> Any:
+        arrays = info.context.get(WIRE_ARRAYS) if info.context else None
+        if arrays is None:
+            return array
+        arrays.append(array)
+        return {"$array": len(arrays) - 1}
 
     def check(self, value: Any) -> np.ndarray:
         if not isinstance(value, np.ndarray):
@@ -94,10 +114,10 @@ class ArraySpec:
     def __get_pydantic_core_schema__(
         self, source: Any, handler: GetCoreSchemaHandler
     ) -> core_schema.CoreSchema:
-        return core_schema.no_info_plain_validator_function(
-            self.check,
+        return core_schema.with_info_plain_validator_function(
+            self._validate,
             serialization=core_schema.plain_serializer_function_ser_schema(
-                lambda array: array, when_used="always"
+                self._serialize, info_arg=True, when_used="always"
             ),
         )
 
@@ -117,3 +137,17 @@ class ArraySpec:
                 "finite": self.finite,
             },
         }
+
+
+def _array_reference(value: dict[str, Any], arrays: list[np.ndarray]) -> Any:
+    """Array i of a frame's table for `{"$array": i}`; anything else is returned as is."""
+    if set(value) != {"$array"}:
+        return value
+    index = value["$array"]
+    if not isinstance(index, int) or isinstance(index, bool) or not 0 <= index < len(arrays):
+        raise PydanticCustomError(
+            "array_reference",
+            "refers to array {index}, the frame's table has {count}",
+            {"index": repr(index), "count": len(arrays)},
+        )
+    return arrays[index]

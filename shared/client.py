@@ -12,6 +12,7 @@ from contextvars import ContextVar
 from dataclasses import dataclass
 from types import TracebackType
 
+import pydantic_core
 import zenoh
 from lensdff.shared.codec import decode, encode
 from lensdff.shared.config import RuntimeSettings, runtime_settings
@@ -71,8 +72,8 @@ class RequestMeta:
                 f"request attachment of {len(raw)} bytes exceeds {MAX_ATTACHMENT_BYTES} bytes"
             )
         try:
-            body = json.loads(raw.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError):
+            body = pydantic_core.from_json(raw)
+        except ValueError:
             raise BadRequestError(
                 'request attachment must be UTF-8 JSON like {"timeout_s": 10}'
             ) from None

@@ -24,11 +24,13 @@ payload before it is used.
 from __future__ import annotations
 
 import json
+import math
 import struct
 from typing import Any, TypeVar
 
 import numpy as np
-from lensdff.shared.arrays import MAX_NDIM, WIRE_DTYPES
+import pydantic_core
+from lensdff.shared.arrays import MAX_NDIM, WIRE_ARRAYS, WIRE_DTYPES
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.messages import Message
 from pydantic import ValidationError
@@ -42,7 +44,16 @@ MAX_ARRAYS = 4096
 ENCODING_FRAME = "application/octet-stream;lensdff-frame-v1"
 ENCODING_JSON = "application/json"
 
-_NUMPY_BY_WIRE = {wire: np.dtype(wire) for wire in WIRE_DTYPES.values()}
+# wire dtype string -> (its numpy dtype, the same in native byte order for the arrays we hand out)
+_NUMPY_BY_WIRE = {
+    wire: (np.dtype(wire), np.dtype(wire).newbyteorder("=")) for wire in WIRE_DTYPES.values()
+}
+# numpy dtype (any byte order) -> (wire dtype string, its little-endian numpy dtype)
+_WIRE_BY_NUMPY = {
+    dtype: (wire, np.dtype(wire))
+    for name, wire in WIRE_DTYPES.items()
+    for dtype in (np.dtype(name), np.dtype(name).newbyteorder(">"))
+}
 
 M = TypeVar("M", bound=Message)
 
@@ -55,42 +66,35 @@ def _pad(n: int) -> int:
     return (-n) % ALIGNMENT
 
 
-def _lift_arrays(value: Any, arrays: list[np.ndarray]) -> Any:
-    """Replace every ndarray in a dumped message by {"$array": i}, collecting them."""
-    if isinstance(value, np.ndarray):
-        arrays.append(value)
-        return {"$array": len(arrays) - 1}
-    if isinstance(value, dict):
-        return {key: _lift_arrays(item, arrays) for key, item in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_lift_arrays(item, arrays) for item in value]
-    return value
-
-
 def encode_frame(message: Message) -> bytes:
+    """`message` as a frame, even when it has no arrays."""
     arrays: list[np.ndarray] = []
-    body = _lift_arrays(message.model_dump(mode="python"), arrays)
+    body = message.model_dump_json(context={WIRE_ARRAYS: arrays}).encode()
     return _frame(type(message).__name__, body, arrays)
 
 
 def encode(message: Message) -> tuple[bytes, str]:
     """The payload and its Zenoh encoding: plain JSON when the message has no arrays."""
     arrays: list[np.ndarray] = []
-    body = _lift_arrays(message.model_dump(mode="python"), arrays)
+    body = message.model_dump_json(context={WIRE_ARRAYS: arrays}).encode()
     if arrays:
         return _frame(type(message).__name__, body, arrays), ENCODING_FRAME
-    return message.model_dump_json().encode(), ENCODING_JSON
+    return body, ENCODING_JSON
 
 
-def _frame(type_name: str, body: Any, arrays: list[np.ndarray]) -> bytes:
+def _frame(type_name: str, body: bytes, arrays: list[np.ndarray]) -> bytes:
     table = []
     chunks: list[bytes | memoryview] = []
     offset = 0
     for array in arrays:
-        wire = WIRE_DTYPES.get(array.dtype.name)
-        if wire is None:
+        found = _WIRE_BY_NUMPY.get(array.dtype)
+        if found is None:
             raise TypeError(f"dtype {array.dtype} cannot travel on the wire")
-        little = np.ascontiguousarray(array, dtype=np.dtype(wire))
+        wire, wire_dtype = found
+        if array.dtype == wire_dtype and array.flags.c_contiguous:
+            little = array  # already what travels: no copy until the payload is joined
+        else:
+            little = np.ascontiguousarray(array, dtype=wire_dtype)
         table.append(
             {"dtype": wire, "shape": list(little.shape), "offset": offset, "nbytes": little.nbytes}
         )
@@ -100,11 +104,9 @@ def _frame(type_name: str, body: Any, arrays: list[np.ndarray]) -> bytes:
         if pad:
             chunks.append(bytes(pad))
         offset += little.nbytes + pad
-    header = json.dumps(
-        {"type": type_name, "body": body, "arrays": table},
-        separators=(",", ":"),
-        allow_nan=False,
-    ).encode()
+    # The body is already JSON (pydantic wrote it); the type name is a Python identifier.
+    table_json = json.dumps(table, separators=(",", ":")).encode()
+    header = b'{"type":"%s","body":%s,"arrays":%s}' % (type_name.encode(), body, table_json)
     prefix = _PREFIX.pack(MAGIC, FRAME_VERSION, 0, len(header))
     head_pad = bytes(_pad(len(prefix) + len(header)))
     return b"".join([prefix, header, head_pad, *chunks])
@@ -113,11 +115,10 @@ def _frame(type_name: str, body: Any, arrays: list[np.ndarray]) -> bytes:
 def decode(payload: bytes, expected: type[M]) -> M:
     """Parse a frame or plain JSON payload into `expected`, or raise a typed BadRequest."""
     try:
-        if payload[:4] == MAGIC:
-            body = _decode_frame_body(payload, expected)
-        else:
-            body = _decode_json_body(payload)
-        return expected.model_validate(body)
+        if payload[:4] != MAGIC:  # plain JSON: no array table, so no array references
+            return expected.model_validate(_decode_json_body(payload))
+        body, arrays = _decode_frame_body(payload, expected)
+        return expected.model_validate(body, context={WIRE_ARRAYS: arrays})
     except RecursionError:  # JSON nested thousands deep: no message is
         raise WireFormatError("payload JSON is nested too deeply to be a message") from None
     except ValidationError as error:
@@ -131,8 +132,8 @@ def _decode_json_body(payload: bytes) -> Any:
     if not payload.strip():
         return {}
     try:
-        body = json.loads(payload.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        body = pydantic_core.from_json(payload)
+    except ValueError as error:  # also invalid UTF-8, and nesting past the parser's limit
         raise WireFormatError(
             f"payload is neither a LensDFF frame (magic {MAGIC!r}) nor valid UTF-8 JSON: {error}"
         ) from None
@@ -141,7 +142,9 @@ def _decode_json_body(payload: bytes) -> Any:
     return body
 
 
-def _decode_frame_body(payload: bytes, expected: type[Message]) -> Any:
+def _decode_frame_body(
+    payload: bytes, expected: type[Message]
+) -> tuple[Any, list[np.ndarray]]:
     if len(payload) < _PREFIX.size:
         raise WireFormatError(f"frame truncated: {len(payload)} bytes, the prefix alone is 12")
     _, version, _flags, header_len = _PREFIX.unpack_from(payload)
@@ -154,8 +157,8 @@ def _decode_frame_body(payload: bytes, expected: type[Message]) -> Any:
             f"frame header length {header_len} runs past the payload of {len(payload)} bytes"
         )
     try:
-        header = json.loads(payload[_PREFIX.size : _PREFIX.size + header_len].decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        header = pydantic_core.from_json(payload[_PREFIX.size : _PREFIX.size + header_len])
+    except ValueError as error:
         raise WireFormatError(f"frame header is not valid UTF-8 JSON: {error}") from None
     if not isinstance(header, dict) or set(header) != {"type", "body", "arrays"}:
         raise WireFormatError('frame header must be an object with "type", "body", "arrays"')
@@ -165,8 +168,7 @@ def _decode_frame_body(payload: bytes, expected: type[Message]) -> Any:
         )
     data_start = _PREFIX.size + header_len + _pad(_PREFIX.size + header_len)
     data = memoryview(payload)[data_start:]
-    arrays = _read_array_table(header["arrays"], data)
-    return _place_arrays(header["body"], arrays)
+    return header["body"], _read_array_table(header["arrays"], data)
 
 
 def _read_array_table(table: Any, data: memoryview) -> list[np.ndarray]:
@@ -177,8 +179,8 @@ def _read_array_table(table: Any, data: memoryview) -> list[np.ndarray]:
         where = f"array {index}"
         if not isinstance(entry, dict) or set(entry) != {"dtype", "shape", "offset", "nbytes"}:
             raise WireFormatError(f'{where}: needs exactly "dtype", "shape", "offset", "nbytes"')
-        dtype = _NUMPY_BY_WIRE.get(entry["dtype"]) if isinstance(entry["dtype"], str) else None
-        if dtype is None:
+        found = _NUMPY_BY_WIRE.get(entry["dtype"]) if isinstance(entry["dtype"], str) else None
+        if found is None:
             raise WireFormatError(
                 f"{where}: dtype {entry['dtype']!r} is not one of {sorted(_NUMPY_BY_WIRE)} "
                 "(arrays are little-endian)"
@@ -192,7 +194,8 @@ def _read_array_table(table: Any, data: memoryview) -> list[np.ndarray]:
             raise WireFormatError(f"{where}: shape must be at most {MAX_NDIM} non-negative ints")
         if not _is_count(offset) or not _is_count(nbytes):
             raise WireFormatError(f"{where}: offset and nbytes must be non-negative ints")
-        count = int(np.prod(shape, dtype=object)) if shape else 1
+        dtype, native = found
+        count = math.prod(shape)  # exact: Python ints do not overflow
         if count * dtype.itemsize != nbytes:
             raise WireFormatError(
                 f"{where}: shape {shape} of {entry['dtype']} needs {count * dtype.itemsize} "
@@ -204,27 +207,13 @@ def _read_array_table(table: Any, data: memoryview) -> list[np.ndarray]:
                 f"of {len(data)} bytes (truncated payload?)"
             )
         array = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
-        arrays.append(array.reshape(shape).astype(dtype.newbyteorder("="), copy=False))
+        array = array.reshape(shape)
+        arrays.append(array if native == dtype else array.astype(native))
     return arrays
 
 
 def _is_count(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
-
-
-def _place_arrays(value: Any, arrays: list[np.ndarray]) -> Any:
-    if isinstance(value, dict):
-        if set(value) == {"$array"}:
-            index = value["$array"]
-            if not _is_count(index) or index >= len(arrays):
-                raise WireFormatError(
-                    f"body refers to array {index!r}, the table has {len(arrays)}"
-                )
-            return arrays[index]
-        return {key: _place_arrays(item, arrays) for key, item in value.items()}
-    if isinstance(value, list):
-        return [_place_arrays(item, arrays) for item in value]
-    return value
 
 
 def _error_list(error: ValidationError) -> list[dict[str, str]]:
