@@ -5,7 +5,7 @@ run: the service path is `ping` on a real planner (codec, limits, worker pool, t
 client); the bare path is a queryable that echoes its payload. Requests alternate between
 the two so drift affects both alike.
 
-    python benchmarks/transport.py [--repeats 30]
+    python benchmarks/transport.py [--repeats 100]
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def serve_bare(endpoint: str) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--repeats", type=int, default=100)
     parser.add_argument("--serve-bare", metavar="ENDPOINT", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.serve_bare:

@@ -142,9 +142,7 @@ def _decode_json_body(payload: bytes) -> Any:
     return body
 
 
-def _decode_frame_body(
-    payload: bytes, expected: type[Message]
-) -> tuple[Any, list[np.ndarray]]:
+def _decode_frame_body(payload: bytes, expected: type[Message]) -> tuple[Any, list[np.ndarray]]:
     if len(payload) < _PREFIX.size:
         raise WireFormatError(f"frame truncated: {len(payload)} bytes, the prefix alone is 12")
     _, version, _flags, header_len = _PREFIX.unpack_from(payload)

@@ -1,8 +1,11 @@
 """Demos from simulation, the stand-in for teleoperation (`lensdff demo record`).
 
 Render the demo views of an object, perceive it in each view, then search grasps of the
-primitive with the normal-based sampler (planner `sample`) and keep one that the evaluator
-holds for 3 s without pre-grasp penetration; store it in distill (`demos/add`).
+primitive with the normal-based sampler (planner `sample`), keep those that the evaluator
+holds for 3 s without pre-grasp penetration, and store the most robust of them in distill
+(`demos/add`): each candidate is run again moved by a few millimetres and tilted by a few
+degrees (`RecordSettings.robust_trials`), and the one that holds most often wins, as a
+teleoperator would show a firm grasp rather than one that barely holds.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from lensdff.shared.messages import (
     DemoSummary,
     EvaluateReply,
     EvaluateRequest,
+    Grasp,
     GraspReply,
     ObjectCloud,
     Observation,
@@ -32,6 +36,7 @@ from lensdff.shared.messages import (
     SceneReply,
     SceneRequest,
 )
+from scipy.spatial.transform import Rotation
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +51,13 @@ class RecordSettings:
     # view has ~20k points x 384 features, 4 views would be a ~75 MB demo.
     view_voxel_m: float = 0.003
     timeout_s: float = 120.0
+    # Robust choice among the holding grasps of a round: each is re-run this many times,
+    # its palm moved up to `robust_shift_m` and tilted up to `robust_tilt_rad` (uniform,
+    # seeded); 0 keeps the first grasp that held.
+    robust_trials: int = 8
+    robust_candidates: int = 4  # at most this many held grasps of a round are compared
+    robust_shift_m: float = 0.005
+    robust_tilt_rad: float = 0.05
 
 
 class NoHoldingGraspError(NotFoundError):
@@ -187,8 +199,17 @@ def record_demo(
                 f"{len(held)}/{len(evaluated.results)} held"
             )
         if held:
-            chosen = sampled.grasps[held[0]]
-            contact = evaluated.results[held[0]].joints_at_contact_rad
+            best = _most_robust(
+                client,
+                scene,
+                object_name,
+                sampled.grasps,
+                held,
+                settings,
+                seed * 1000 + round_index,
+            )
+            chosen = sampled.grasps[best]
+            contact = evaluated.results[best].joints_at_contact_rad
             # The demo grasp is the hand as it held the object: the joints where the
             # fingers stopped, not the closing target pushed past contact.
             grasp = chosen.model_copy(
@@ -219,3 +240,66 @@ def record_demo(
         f"{settings.max_rounds * settings.grasps_per_round} trials",
         details={"object": object_name, "primitive": primitive},
     )
+
+
+def perturbed(
+    T_world_palm: np.ndarray, shift_m: float, tilt_rad: float, rng: np.random.Generator
+) -> np.ndarray:
+    """`T_world_palm: (4, 4)` moved by a uniform random offset of at most `shift_m` and
+    turned about the palm origin by a uniform random angle of at most `tilt_rad`."""
+    direction = rng.normal(size=3)
+    offset = direction / np.linalg.norm(direction) * shift_m * rng.uniform() ** (1 / 3)
+    axis = rng.normal(size=3)
+    turn = Rotation.from_rotvec(axis / np.linalg.norm(axis) * tilt_rad * rng.uniform())
+    T = np.array(T_world_palm, dtype=np.float64)
+    T[:3, :3] = turn.as_matrix() @ T[:3, :3]
+    T[:3, 3] += offset
+    return T
+
+
+def _most_robust(
+    client: Client,
+    scene: Scene,
+    object_name: str,
+    grasps: list[Grasp],
+    held: list[int],
+    settings: RecordSettings,
+    seed: int,
+) -> int:
+    """Of the held candidates `held` (indices into `grasps`), the one whose perturbed
+    copies hold most often (ties: the first); `held[0]` when robustness is off."""
+    held = held[: settings.robust_candidates]
+    if settings.robust_trials <= 0 or len(held) == 1:
+        return held[0]
+    rng = np.random.default_rng(seed)
+    trials = [
+        grasps[i].model_copy(
+            update={
+                "T_world_palm": perturbed(
+                    grasps[i].T_world_palm, settings.robust_shift_m, settings.robust_tilt_rad, rng
+                )
+            }
+        )
+        for i in held
+        for _ in range(settings.robust_trials)
+    ]
+    evaluated = client.request(
+        "evaluator",
+        "evaluate",
+        EvaluateRequest(scene=scene, target=object_name, grasps=trials),
+        timeout_s=settings.timeout_s,
+    )
+    assert isinstance(evaluated, EvaluateReply)
+    holds = [
+        sum(
+            bool(result.held_over_s.get(HOLD_BUCKET))
+            for result in evaluated.results[
+                k * settings.robust_trials : (k + 1) * settings.robust_trials
+            ]
+        )
+        for k in range(len(held))
+    ]
+    log.info(
+        "%s: robustness of the held grasps %s (of %d)", object_name, holds, settings.robust_trials
+    )
+    return held[int(np.argmax(holds))]
