@@ -27,8 +27,14 @@ from lensdff.shared.pipeline.bench import (
     TargetOutcome,
     run_benchmark,
 )
+from lensdff.shared.pipeline.failures import DemoFailures, failure_key
 from lensdff.shared.pipeline.plan import TEST_SCENES, DemoScene, DemoSpec, demo_specs
-from lensdff.shared.pipeline.record import NoHoldingGraspError, record_demo, scene_of
+from lensdff.shared.pipeline.record import (
+    NoHoldingGraspError,
+    RecordSettings,
+    record_demo,
+    scene_of,
+)
 from lensdff.shared.pipeline.report import grasp_pictures, success_table, write_report
 from lensdff.shared.stack import LocalStack, default_run_dir, free_port, port_in_use
 from tqdm import tqdm
@@ -41,8 +47,22 @@ def needed_primitives() -> set[str]:
     return {t.primitive for scene in TEST_SCENES for t in scene.targets}
 
 
-def ensure_demos(client: Client, *, full: bool, timeout_s: float = 120.0) -> list[str]:
-    """Record the demos the benchmark needs that the store lacks; returns what was done."""
+def ensure_demos(
+    client: Client,
+    *,
+    full: bool,
+    timeout_s: float = 120.0,
+    failures: DemoFailures | None = None,
+    retry_failed: bool = False,
+) -> list[str]:
+    """Record the demos the benchmark needs that the store lacks; returns what was done.
+
+    Specs whose search found no holding grasp before are skipped (`failures`, default
+    `$LENSDFF_HOME/demo-failures.json`) unless `retry_failed`."""
+    failures = failures if failures is not None else DemoFailures()
+    if retry_failed:
+        failures.clear()
+    settings = RecordSettings(timeout_s=timeout_s)
     listed = client.request("distill", "demos/list", DemoListRequest(), timeout_s=timeout_s)
     perception = client.request("perception", "health", timeout_s=timeout_s)
     assert isinstance(listed, DemoList) and isinstance(perception, Health)
@@ -52,15 +72,24 @@ def ensure_demos(client: Client, *, full: bool, timeout_s: float = 120.0) -> lis
     have = {(d.object_name, d.primitive, d.prompt) for d in usable}
     have_primitives = {d.primitive for d in usable}
     wanted: list[tuple[DemoScene, DemoSpec]] = []
+    notes = []
+    remembered = 0
     for scene, spec in demo_specs():
         if (spec.object_name, spec.primitive, spec.prompt) in have:
             continue
         if not full and spec.primitive not in needed_primitives():
             continue
+        if failure_key(spec, scene.seed, str(backend), settings) in failures:
+            remembered += 1
+            continue
         wanted.append((scene, spec))
-    notes = []
+    if remembered:
+        notes.append(
+            f"skipped {remembered} demo specs that found no holding grasp before "
+            f"({failures.path}; --retry-demos tries them again)"
+        )
     if not wanted:
-        return [f"demo store holds {len(usable)} usable demos; nothing to record"]
+        return [f"demo store holds {len(usable)} usable demos; nothing to record", *notes]
     bar = tqdm(wanted, desc="recording demos", unit="demo")
     for scene_spec, spec in bar:
         if not full and spec.primitive in have_primitives:
@@ -73,10 +102,12 @@ def ensure_demos(client: Client, *, full: bool, timeout_s: float = 120.0) -> lis
                 spec.object_name,
                 spec.primitive,
                 spec.prompt,
+                settings=settings,
                 progress=lambda text: bar.set_postfix_str(text),
             )
         except NoHoldingGraspError as error:
             notes.append(f"skipped {spec.object_name}/{spec.primitive}: {error.message}")
+            failures.add(failure_key(spec, scene_spec.seed, str(backend), settings), error.message)
             continue
         have_primitives.add(spec.primitive)
         notes.append(f"recorded {summary.demo_id}")
@@ -164,6 +195,11 @@ def add_arguments(parser: argparse.ArgumentParser, *, main_job: bool) -> None:
     parser.add_argument("--layouts", type=int, default=None, help="scene layouts (seeds)")
     parser.add_argument("--json", type=Path, default=None, help="also write the table here")
     parser.add_argument("--no-pictures", action="store_true", help="skip the grasp pictures")
+    parser.add_argument(
+        "--retry-demos",
+        action="store_true",
+        help="search again the demo specs that found no holding grasp before",
+    )
     if main_job:
         parser.add_argument(
             "--keep-stack", action="store_true", help="leave the stack running afterwards"
@@ -183,7 +219,7 @@ def run(args: argparse.Namespace, *, main_job: bool) -> int:
     stack, started_here = _stack_for(args.run_dir or default_run_dir())
     try:
         with stack.connect() as client:
-            for note in ensure_demos(client, full=args.full):
+            for note in ensure_demos(client, full=args.full, retry_failed=args.retry_demos):
                 print(note, flush=True)
             result = benchmark(client, methods, layouts, args.grasps)
     finally:

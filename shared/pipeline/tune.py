@@ -123,6 +123,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grasps", type=int, default=10, help="grasps per target and branch")
     parser.add_argument("--run-dir", type=Path, default=None, help="default ~/.lensdff/stack")
     parser.add_argument("--dry-run", action="store_true", help="print the curve, write nothing")
+    parser.add_argument(
+        "--retry-demos",
+        action="store_true",
+        help="search again the demo specs that found no holding grasp before",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -131,7 +136,7 @@ def main(args: argparse.Namespace) -> int:
     stack, started_here = _stack_for(args.run_dir or default_run_dir())
     try:
         with stack.connect() as client:
-            for note in ensure_demos(client, full=True):
+            for note in ensure_demos(client, full=True, retry_failed=args.retry_demos):
                 print(note, flush=True)
             health = client.request("distill", "health")
             perception = client.request("perception", "health")
