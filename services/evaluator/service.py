@@ -49,7 +49,7 @@ def _trial(scene: Scene, target: str, grasp: Grasp, protocol: TrialProtocol) -> 
 
     # A fresh world per trial: a world reused across trials (restoreState) was measured to
     # change 1 of 120 benchmark outcomes with the worker count (docs/evaluation.md, Speed).
-    worlds = WorldCache(max_worlds=1)
+    worlds = WorldCache(max_worlds=1, visual=False)  # simulated, never rendered
     try:
         return run_trial(scene, target, grasp, protocol, worlds)
     finally:

@@ -14,7 +14,8 @@
 object the hand does not touch scores 0 s.
 
 Speed (docs/evaluation.md, "Speed"): building a world (the objects' collision and render
-meshes, the hand's URDF) costs 25-85 ms, as much as a whole missed trial, so a
+meshes, the hand's URDF) costs 25-85 ms (about 33 ms without the render meshes, which
+trial worlds leave out), a large part of a missed trial, so a
 `WorldCache` builds each scene once, in its own client, with the hand loaded, and saves
 that state (`saveState`); every trial starts with `restoreState`. Measured: on the
 benchmark's multi-object scenes a reused world changed 1 of 120 outcomes with the trial
@@ -96,14 +97,19 @@ class WorldCache:
     """Built trial worlds of one process, least recently used first out.
 
     Each world lives in its own headless client (DIRECT), so a cached scene never sees the
-    bodies of another. `close` disconnects them all.
+    bodies of another. `close` disconnects them all. `visual=False` builds the objects
+    without render meshes: worlds for trials only (the same dynamics, half the build
+    time); `render-grasp` keeps them.
     """
 
-    def __init__(self, max_worlds: int, library: ObjectLibrary | None = None) -> None:
+    def __init__(
+        self, max_worlds: int, library: ObjectLibrary | None = None, *, visual: bool = True
+    ) -> None:
         if max_worlds < 1:
             raise ValueError(f"max_worlds must be at least 1, got {max_worlds}")
         self.max_worlds = max_worlds
         self.library = library
+        self.visual = visual
         self._worlds: OrderedDict[str, TrialWorld] = OrderedDict()
 
     def __len__(self) -> int:
@@ -123,7 +129,7 @@ class WorldCache:
         if client_id < 0:
             raise RuntimeError("PyBullet could not start a DIRECT client")
         try:
-            world = build_world(scene, client_id, library=self.library)
+            world = build_world(scene, client_id, library=self.library, visual=self.visual)
             hand = load_hand(client_id, fixed_base=True)
             state_id = pybullet.saveState(physicsClientId=client_id)
         except BaseException:

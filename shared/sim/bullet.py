@@ -135,11 +135,14 @@ def load_object(
     name: str | None = None,
     mass_kg: float | None = None,
     friction: float | None = None,
+    visual: bool = True,
 ) -> LoadedObject:
     """Create the multibody of `model` at `T_world_object: (4, 4)` in client `client_id`.
 
     `name` (default: the category) is the object's name in the scene; `mass_kg` and
-    `friction` override the model's (a `SceneObject` carries its own).
+    `friction` override the model's (a `SceneObject` carries its own). `visual=False`
+    leaves out the render meshes (half the cost of loading): physics only, for bodies no
+    camera sees; the dynamics are the same.
     """
     object_name = name or model.category
     total_mass = model.mass_kg if mass_kg is None else float(mass_kg)
@@ -166,7 +169,7 @@ def load_object(
             )
         )
         # The first link of each part carries the whole part's visual; the others none.
-        if part_index in first_link_of_part:
+        if part_index in first_link_of_part or not visual:
             visual_ids.append(-1)
         else:
             first_link_of_part[part_index] = len(visual_ids)
@@ -180,9 +183,8 @@ def load_object(
         inertial.append((center - origin, Rotation.from_matrix(axes).as_quat().tolist()))
         inertia_diagonals.append(diagonal)
 
-    if (
-        min(collision_ids) < 0
-        or min(visual_ids[i] for i in sorted(set(first_link_of_part.values()))) < 0
+    if min(collision_ids) < 0 or (
+        visual and min(visual_ids[i] for i in sorted(set(first_link_of_part.values()))) < 0
     ):
         raise RuntimeError(f"PyBullet refused a shape of {object_name!r} (client {client_id})")
 

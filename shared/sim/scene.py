@@ -88,8 +88,12 @@ def build_world(
     *,
     library: ObjectLibrary | None = None,
     reset: bool = True,
+    visual: bool = True,
 ) -> SimWorld:
     """Rebuild `scene` in client `client_id`: the table and each object at its pose.
+
+    `visual=False` builds the objects without render meshes (see `load_object`): for
+    worlds that are simulated, never rendered.
 
     With `reset` (default) the client is emptied first, so a long-lived renderer does not
     accumulate bodies. Gravity and the time step are set from `PHYSICS`; the evaluator
@@ -113,6 +117,7 @@ def build_world(
             name=item.name,
             mass_kg=item.mass_kg,
             friction=item.friction,
+            visual=visual,
         )
     return world
 

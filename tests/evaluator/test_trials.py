@@ -98,6 +98,23 @@ def test_a_trial_does_not_depend_on_the_trials_before_it(can_scene: Scene) -> No
         fresh.close()
 
 
+def test_a_world_without_render_meshes_gives_the_same_trials() -> None:
+    """The service's trial worlds leave out the render meshes; the results must not move."""
+    scene = make_scene(7, ["soup can", "mug", "pitcher"], n_objects=3)
+    grasps = [
+        can_wrap(scene, offset_world=offset)
+        for offset in (np.zeros(3), np.array([0.0, 0.004, 0.0]), np.array([0.0, 0.0, 0.1]))
+    ]
+    results = {}
+    for visual in (True, False):
+        cache = WorldCache(max_worlds=1, visual=visual)
+        try:
+            results[visual] = [run_trial(scene, "soup can", g, PROTOCOL, cache) for g in grasps]
+        finally:
+            cache.close()
+    assert all(same(a, b) for a, b in zip(results[True], results[False], strict=True))
+
+
 def test_worlds_are_cached_per_scene(can_scene: Scene) -> None:
     cache = WorldCache(max_worlds=2)
     try:
