@@ -13,6 +13,7 @@ import os
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
 from lensdff.shared.keys import DEFAULT_PREFIX
@@ -20,6 +21,14 @@ from lensdff.shared.keys import DEFAULT_PREFIX
 DEFAULT_ROUTER_PORT = 7447
 DEFAULT_ROUTER_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}"
 DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
+
+
+def lensdff_home(env: Mapping[str, str] | None = None) -> Path:
+    """Where the command line and the services keep their state: `$LENSDFF_HOME`, else
+    `~/.lensdff` (the stack's run directory, the demo store, remembered demo failures)."""
+    env = os.environ if env is None else env
+    return Path(env.get("LENSDFF_HOME") or Path.home() / ".lensdff")
+
 
 # name -> (flag, help); the environment variable is LENSDFF_<NAME>.
 ENV: dict[str, tuple[str, str]] = {

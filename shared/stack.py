@@ -21,7 +21,12 @@ from pathlib import Path
 
 import psutil
 from lensdff.shared.client import Client
-from lensdff.shared.config import DEFAULT_ROUTER_PORT, RuntimeSettings, ZenohSettings
+from lensdff.shared.config import (
+    DEFAULT_ROUTER_PORT,
+    RuntimeSettings,
+    ZenohSettings,
+    lensdff_home,
+)
 from lensdff.shared.errors import LensdffError, UnavailableError
 from lensdff.shared.keys import DEFAULT_PREFIX, SERVICES
 from lensdff.shared.messages import Health
@@ -33,8 +38,7 @@ ROUTER = "router"
 
 
 def default_run_dir() -> Path:
-    home = Path(os.environ.get("LENSDFF_HOME", Path.home() / ".lensdff"))
-    return home / "stack"
+    return lensdff_home() / "stack"
 
 
 def free_port() -> int:

@@ -40,7 +40,7 @@ from lensdff.distill.domain import (
 )
 from lensdff.distill.domain import FeatureField as DomainField
 from lensdff.distill.store import DemoRecord, DemoStore
-from lensdff.shared.config import RuntimeSettings
+from lensdff.shared.config import RuntimeSettings, lensdff_home
 from lensdff.shared.errors import BadRequestError, NotFoundError
 from lensdff.shared.grasping.features import Field, mean_grasp_feature
 from lensdff.shared.hand.grasp import grasp_from_pose_np, pose_from_grasp_np
@@ -76,8 +76,7 @@ class DistillSettings:
         env = dict(os.environ) if env is None else env
         data_dir = getattr(args, "data_dir", None) or env.get("LENSDFF_DATA_DIR")
         if not data_dir:
-            home = env.get("LENSDFF_HOME") or str(Path.home() / ".lensdff")
-            data_dir = str(Path(home) / "data")
+            data_dir = str(lensdff_home(env) / "data")
         backend = getattr(args, "backend", None) or env.get("LENSDFF_DISTILL_BACKEND")
         return cls(Path(data_dir).expanduser(), backend or None)
 

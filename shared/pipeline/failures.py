@@ -22,6 +22,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from lensdff.shared import __version__
+from lensdff.shared.config import lensdff_home
 from lensdff.shared.pipeline.plan import DemoSpec
 from lensdff.shared.pipeline.record import RecordSettings
 
@@ -31,7 +32,7 @@ FAILURES_FILE = "demo-failures.json"
 
 
 def failures_path() -> Path:
-    return Path(os.environ.get("LENSDFF_HOME", Path.home() / ".lensdff")) / FAILURES_FILE
+    return lensdff_home() / FAILURES_FILE
 
 
 def failure_key(spec: DemoSpec, scene_seed: int, backend: str, settings: RecordSettings) -> str:
