@@ -14,7 +14,7 @@ from types import TracebackType
 
 import pydantic_core
 import zenoh
-from lensdff.shared.codec import decode, encode
+from lensdff.shared.codec import decode, encode_for_send
 from lensdff.shared.config import RuntimeSettings, runtime_settings
 from lensdff.shared.errors import (
     ERROR_TYPES,
@@ -170,7 +170,7 @@ class Client:
                 f"{service}/{verb} takes a {verb_contract.request.__name__}, "
                 f"not a {type(message).__name__}"
             )
-        payload, encoding = encode(message)
+        payload, encoding = encode_for_send(message)
         return self.request_bytes(service, verb, payload, encoding=encoding, timeout_s=timeout_s)
 
     def request_bytes(

@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import math
 import struct
+import threading
 from typing import Any, TypeVar
 
 import numpy as np
@@ -82,7 +83,57 @@ def encode(message: Message) -> tuple[bytes, str]:
     return body, ENCODING_JSON
 
 
+def encode_for_send(message: Message) -> tuple[bytes | bytearray, str]:
+    """As `encode`, but a frame is written into this thread's reused send buffer.
+
+    For payloads handed straight to Zenoh, which copies them when the call is made: a
+    large frame then lands in memory that is already mapped instead of a fresh
+    allocation the kernel must fault in page by page (most of what a 1 MB frame costs).
+    The buffer is overwritten by this thread's next `encode_for_send`.
+    """
+    arrays: list[np.ndarray] = []
+    body = message.model_dump_json(context={WIRE_ARRAYS: arrays}).encode()
+    if not arrays:
+        return body, ENCODING_JSON
+    prefix, header, chunks = _frame_parts(type(message).__name__, body, arrays)
+    size = len(prefix) + len(header) + sum(len(chunk) for chunk in chunks)
+    buffer = _send_buffer(size)
+    with memoryview(buffer) as view:
+        at = 0
+        for part in (prefix, header, *chunks):
+            view[at : at + len(part)] = part
+            at += len(part)
+    return buffer, ENCODING_FRAME
+
+
+class _SendBuffer(threading.local):
+    buffer: bytearray | None = None
+
+
+_SEND = _SendBuffer()
+
+
+def _send_buffer(size: int) -> bytearray:
+    """This thread's send buffer resized to `size` bytes (its contents are stale)."""
+    buffer = _SEND.buffer
+    if buffer is None:
+        buffer = _SEND.buffer = bytearray(size)
+    elif len(buffer) > size:
+        del buffer[size:]  # CPython keeps the allocation unless it shrinks below half
+    elif len(buffer) < size:
+        buffer.extend(bytes(size - len(buffer)))
+    return buffer
+
+
 def _frame(type_name: str, body: bytes, arrays: list[np.ndarray]) -> bytes:
+    prefix, header, chunks = _frame_parts(type_name, body, arrays)
+    return b"".join([prefix, header, *chunks])
+
+
+def _frame_parts(
+    type_name: str, body: bytes, arrays: list[np.ndarray]
+) -> tuple[bytes, bytes, list[bytes | memoryview]]:
+    """The frame's prefix, header (padded) and data chunks (arrays and padding)."""
     table = []
     chunks: list[bytes | memoryview] = []
     offset = 0
@@ -108,8 +159,7 @@ def _frame(type_name: str, body: bytes, arrays: list[np.ndarray]) -> bytes:
     table_json = json.dumps(table, separators=(",", ":")).encode()
     header = b'{"type":"%s","body":%s,"arrays":%s}' % (type_name.encode(), body, table_json)
     prefix = _PREFIX.pack(MAGIC, FRAME_VERSION, 0, len(header))
-    head_pad = bytes(_pad(len(prefix) + len(header)))
-    return b"".join([prefix, header, head_pad, *chunks])
+    return prefix, header + bytes(_pad(len(prefix) + len(header))), chunks
 
 
 def decode(payload: bytes, expected: type[M]) -> M:

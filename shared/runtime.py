@@ -36,7 +36,7 @@ from typing import Any, ClassVar
 import zenoh
 from lensdff.shared import __version__
 from lensdff.shared.client import Client, RequestMeta, deadline_scope
-from lensdff.shared.codec import ENCODING_JSON, decode, encode
+from lensdff.shared.codec import ENCODING_JSON, decode, encode_for_send
 from lensdff.shared.config import RuntimeSettings, add_runtime_arguments, runtime_settings
 from lensdff.shared.errors import BadRequestError, BusyError, InternalError, LensdffError
 from lensdff.shared.keys import KeySpace
@@ -324,7 +324,7 @@ class Service:
                         f"handler returned {type(reply).__name__}, expected "
                         f"{verb_contract.reply.__name__}"
                     )
-                body, encoding = encode(reply)
+                body, encoding = encode_for_send(reply)
                 echo = RequestMeta(request_id=meta.request_id).encode() if meta.request_id else None
                 query.reply(key, body, encoding=encoding, attachment=echo)
                 return True

@@ -73,6 +73,19 @@ def test_large_arrays_round_trip() -> None:
     assert len(codec.encode(ping)[0]) < 12_000_000 + 1024  # raw bytes, no JSON numbers
 
 
+def test_send_buffer_frames_equal_fresh_ones_whatever_came_before() -> None:
+    """The reused send buffer shrinks and grows; stale bytes must never reach the wire."""
+    rng = np.random.default_rng(2)
+    # Sizes chosen to shrink a little (allocation kept), a lot (reallocated) and grow;
+    # odd lengths make the padding after each array and after the header matter.
+    for size in (1_000_003, 999_997, 13, 2_000_001, 5, 0, 700_001):
+        message = m.PingReply(service="planner", payload=rng.integers(1, 256, size, np.uint8))
+        sent, encoding = codec.encode_for_send(message)
+        assert (bytes(sent), encoding) == codec.encode(message)
+    small = m.HealthRequest()
+    assert codec.encode_for_send(small) == codec.encode(small)  # plain JSON: no buffer
+
+
 def test_frame_layout_is_as_documented() -> None:
     message = m.PingReply(service="planner", payload=np.arange(5, dtype=np.uint8))
     frame = codec.encode_frame(message)
