@@ -47,8 +47,6 @@ import zenoh
 from lensdff.shared.client import Client, RequestMeta
 from lensdff.shared.codec import decode, encode
 from lensdff.shared.messages import (
-    DemoList,
-    DemoListRequest,
     ErrorReply,
     GraspReply,
     GraspRequest,
@@ -56,6 +54,7 @@ from lensdff.shared.messages import (
     ObserveReply,
     ObserveRequest,
 )
+from lensdff.shared.pipeline.main_job import usable_demos
 from lensdff.shared.pipeline.record import NoHoldingGraspError, record_demo, scene_of
 from lensdff.shared.router import SHARED_MEMORY_ENV
 from lensdff.shared.stack import LocalStack, free_port
@@ -249,9 +248,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"stack up in {time.monotonic() - t0:.1f} s", flush=True)
     try:
         with stack.connect() as client:
-            listed = client.request("distill", "demos/list", DemoListRequest())
-            assert isinstance(listed, DemoList)
-            have = {d.primitive for d in listed.demos}
+            usable, _backend = usable_demos(client)
+            have = {d.primitive for d in usable}
             for demo in config.demos:
                 if demo.primitive in have:
                     continue

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import time
-import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
@@ -198,7 +197,7 @@ class Client:
             payload=payload,
             encoding=encoding,
             timeout=timeout_s,
-            attachment=RequestMeta(timeout_s, uuid.uuid4().hex).encode(),
+            attachment=RequestMeta(timeout_s).encode(),
             target=zenoh.QueryTarget.BEST_MATCHING,
             # Replies inherit the query's QoS: block rather than drop large messages.
             congestion_control=zenoh.CongestionControl.BLOCK,

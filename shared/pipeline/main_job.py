@@ -19,7 +19,7 @@ from pathlib import Path
 
 from lensdff.shared.client import Client
 from lensdff.shared.errors import LensdffError
-from lensdff.shared.messages import DemoList, DemoListRequest, Health
+from lensdff.shared.messages import DemoList, DemoListRequest, DemoSummary, Health
 from lensdff.shared.pipeline.bench import (
     ALL_METHODS,
     METHODS,
@@ -47,6 +47,17 @@ def needed_primitives() -> set[str]:
     return {t.primitive for scene in TEST_SCENES for t in scene.targets}
 
 
+def usable_demos(client: Client, timeout_s: float = 60.0) -> tuple[list[DemoSummary], str | None]:
+    """The stored demos recorded with the vision-language backend perception runs now
+    (a retrained model has a new name: older demos live in another feature space), and
+    that backend's name."""
+    listed = client.request("distill", "demos/list", DemoListRequest(), timeout_s=timeout_s)
+    perception = client.request("perception", "health", timeout_s=timeout_s)
+    assert isinstance(listed, DemoList) and isinstance(perception, Health)
+    backend = perception.backends.get("vision_language")
+    return [d for d in listed.demos if d.backend == backend], backend
+
+
 def ensure_demos(
     client: Client,
     *,
@@ -63,12 +74,7 @@ def ensure_demos(
     if retry_failed:
         failures.clear()
     settings = RecordSettings(timeout_s=timeout_s)
-    listed = client.request("distill", "demos/list", DemoListRequest(), timeout_s=timeout_s)
-    perception = client.request("perception", "health", timeout_s=timeout_s)
-    assert isinstance(listed, DemoList) and isinstance(perception, Health)
-    # Only demos of the backend perception runs now are usable (retrained weights: new name).
-    backend = perception.backends.get("vision_language")
-    usable = [d for d in listed.demos if d.backend == backend]
+    usable, backend = usable_demos(client, timeout_s)
     have = {(d.object_name, d.primitive, d.prompt) for d in usable}
     have_primitives = {d.primitive for d in usable}
     wanted: list[tuple[DemoScene, DemoSpec]] = []

@@ -56,6 +56,18 @@ def test_plain_json_health_works_like_curl(client: Client) -> None:
         assert m.Health.model_validate_json(replies[0].ok.payload.to_bytes()).service == "planner"
 
 
+def test_an_ok_reply_echoes_the_request_id_only_when_one_was_sent(client: Client) -> None:
+    key = client.keys.verb("evaluator", "health")
+    for attachment, echoed in (
+        (b'{"timeout_s": 5, "request_id": "robot-7/42"}', {"request_id": "robot-7/42"}),
+        (b'{"timeout_s": 5}', None),
+    ):
+        reply = list(client.session.get(key, payload=b"{}", attachment=attachment, timeout=5))[0]
+        assert reply.ok is not None
+        got = reply.ok.attachment
+        assert (json.loads(got.to_bytes()) if got is not None else None) == echoed
+
+
 @pytest.mark.parametrize("size", [1_000, 1_000_000, 10_000_000])
 def test_ping_echoes_payloads(client: Client, size: int) -> None:
     payload = np.random.default_rng(size).integers(0, 256, size, np.uint8)

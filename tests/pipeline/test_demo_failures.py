@@ -4,7 +4,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from lensdff.shared.messages import DemoList, Health
+from lensdff.shared.messages import DemoList, DemoSummary, Health
 from lensdff.shared.pipeline import main_job
 from lensdff.shared.pipeline.failures import DemoFailures, failure_key
 from lensdff.shared.pipeline.plan import DemoSpec, demo_specs
@@ -44,9 +44,12 @@ def test_an_unreadable_file_means_nothing_failed(tmp_path: Path, content: str) -
 class FakeClient:
     """Answers the two calls `ensure_demos` makes before recording."""
 
+    def __init__(self, demos: list[DemoSummary] | None = None) -> None:
+        self.demos = demos or []
+
     def request(self, service: str, verb: str, *_: Any, **__: Any) -> Any:
         if (service, verb) == ("distill", "demos/list"):
-            return DemoList(demos=[])
+            return DemoList(demos=self.demos)
         assert (service, verb) == ("perception", "health")
         return Health(
             service="perception",
@@ -89,3 +92,23 @@ def test_ensure_demos_skips_remembered_failures_until_retried(
 
     main_job.ensure_demos(client, full=True, failures=failures, retry_failed=True)  # type: ignore[arg-type]
     assert len(tried) == every_spec
+
+
+def test_only_demos_of_the_running_backend_are_usable() -> None:
+    def demo(demo_id: str, backend: str) -> DemoSummary:
+        return DemoSummary(
+            demo_id=demo_id,
+            object_name="mug",
+            prompt="a mug",
+            primitive="cylindrical",
+            backend=backend,
+            feature_dim=384,
+            created_s=0.0,
+        )
+
+    client = FakeClient(
+        [demo("old", "embedded-minilm-v1@0ld"), demo("now", "embedded-minilm-v1@abc")]
+    )
+    usable, backend = main_job.usable_demos(client)  # type: ignore[arg-type]
+    assert backend == "embedded-minilm-v1@abc"
+    assert [d.demo_id for d in usable] == ["now"]
