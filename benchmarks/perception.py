@@ -7,14 +7,19 @@ cluster; a hit is IoU >= 0.5 with the target's ground-truth mask (the simulator'
 used for scoring only). A `not_found` counts as a miss.
 
 - named: "the {name}", "a {colour} {name}"; paraphrase: held-out paraphrases never used in
-  training (`lensdff.perception.training.HELD_OUT_PARAPHRASES`);
+  training (`lensdff.perception.training.HELD_OUT_PARAPHRASES`); absent: "the {name}" for
+  every library category not in the scene, where the right answer is `not_found`;
+- the library category check (`CategoryCheck`, on by default for this backend) is applied
+  as the service applies it; a prompt it refuses would have been accepted by the
+  threshold alone, so the figures without it are counted in the same pass;
 - part awareness: held-out mugs and hammers, handle pixels vs the other part's pixels
   (`training.evaluate_backend`);
 - speed: median per view of segmentation + features (the `segment` call), per stage.
 
     python benchmarks/perception.py [--scenes 30]
 
-Last line: `select_acc_named=… select_acc_paraphrase=… part_acc=… view_ms_median=…`.
+Last line: `select_acc_named=… select_acc_paraphrase=… absent_accepted=…
+absent_accepted_no_check=… part_acc=… view_ms_median=…`.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ import torch
 from lensdff.perception.config import DEFAULT_THRESHOLDS
 from lensdff.perception.embedded import load_embedded_backend
 from lensdff.perception.segment import segment
+from lensdff.perception.service import library_category_check
 from lensdff.perception.training import (
     TRAINING_SEED_MIN,
     article,
@@ -60,14 +66,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--threshold", type=float, default=DEFAULT_THRESHOLDS["embedded"], help="not-found below"
     )
+    parser.add_argument(
+        "--no-category-check", action="store_true", help="the cosine threshold alone"
+    )
     args = parser.parse_args(argv)
     assert args.scenes < TRAINING_SEED_MIN
     torch.set_num_threads(args.threads)
     backend = load_embedded_backend()
     threshold = args.threshold
     library = default_library()
-    hits = {"named": [], "paraphrase": []}
-    not_found = {"named": 0, "paraphrase": 0}
+    check = None if args.no_category_check else library_category_check(backend)
+    hits: dict[str, list[bool]] = {"named": [], "paraphrase": [], "absent": []}
+    not_found = {"named": 0, "paraphrase": 0, "absent": 0}
+    refused_by_check = {"named": 0, "paraphrase": 0, "absent": 0}
     view_ms: list[float] = []
     stages: dict[str, list[float]] = {}
     for seed in tqdm(range(1, args.scenes + 1), desc="held-out scenes", unit="scene"):
@@ -90,6 +101,11 @@ def main(argv: list[str] | None = None) -> int:
                         f"{article(colour)} {colour} {target.category}",
                     ],
                     "paraphrase": held_out_prompts(target.category, colour),
+                    "absent": [
+                        f"the {name}"
+                        for name in library.names()
+                        if name not in {item.category for item in scene.objects}
+                    ],
                 }
                 for kind, texts in prompts.items():
                     for text, feature in zip(texts, backend.encode_text(texts), strict=True):
@@ -102,10 +118,15 @@ def main(argv: list[str] | None = None) -> int:
                                 feature,
                                 backend,
                                 threshold=threshold,
+                                category_check=check,
                             )
-                        except NotFoundError:
+                        except NotFoundError as error:
                             hits[kind].append(False)
                             not_found[kind] += 1
+                            refused_by_check[kind] += "looks_like" in error.details
+                            continue
+                        if kind == "absent":  # here a hit is an accepted wrong object
+                            hits[kind].append(True)
                             continue
                         hits[kind].append(iou(found.mask, truth) >= IOU_HIT)
                         if kind == "named" and text.startswith("the "):
@@ -123,6 +144,21 @@ def main(argv: list[str] | None = None) -> int:
         f"paraphrase selection:        {100 * paraphrase:.1f} % of {len(hits['paraphrase'])} "
         f"({not_found['paraphrase']} not found)"
     )
+    absent = float(np.mean(hits["absent"])) if hits["absent"] else 0.0
+    absent_no_check = (
+        (sum(hits["absent"]) + refused_by_check["absent"]) / len(hits["absent"])
+        if hits["absent"]
+        else 0.0
+    )
+    print(
+        f"absent object accepted:      {100 * absent:.1f} % of {len(hits['absent'])} prompts "
+        f"(threshold alone: {100 * absent_no_check:.1f} %)"
+    )
+    print(
+        "refused by the category check: "
+        + ", ".join(f"{kind} {count}" for kind, count in refused_by_check.items())
+        + ("" if check is not None else " (check off)")
+    )
     print(
         f"part awareness:              {100 * parts['part_handle']:.1f} % of "
         f"{parts['part_trials']} objects {parts['part_by_category']}"
@@ -134,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     median_ms = statistics.median(view_ms) if view_ms else float("nan")
     print(
         f"select_acc_named={named:.3f} select_acc_paraphrase={paraphrase:.3f} "
+        f"absent_accepted={absent:.3f} absent_accepted_no_check={absent_no_check:.3f} "
         f"part_acc={parts['part_handle']:.3f} view_ms_median={median_ms:.1f}"
     )
     return 0

@@ -9,6 +9,7 @@ Each setting reads a flag, then `LENSDFF_<NAME>`, then the default:
 | device | `--device` | `LENSDFF_DEVICE` | `cpu` (`cuda`, `cuda:1`, ...) |
 | segmenter | `--segmenter` | `LENSDFF_SEGMENTER` | `geometric` |
 | threshold | `--threshold` | `LENSDFF_SELECT_THRESHOLD` | the backend's own (below) |
+| category check | `--category-check` | `LENSDFF_CATEGORY_CHECK` | on (embedded), off (clip) |
 """
 
 from __future__ import annotations
@@ -29,9 +30,32 @@ BACKENDS = ("embedded", "clip")
 #   0.15       96.6 %       85.9 %            35 %
 #   0.20       96.6 %       68.8 %            22 %
 # 0.15 keeps paraphrases above the 75 % target; absent objects are often still "found"
-# (the best cluster of a view always resembles some prompt), so a wrong view is not
-# reliably skipped. CLIP's value is unmeasured (no weights here).
+# (the best cluster of a view always resembles some prompt), which the category check
+# below halves. CLIP's value is unmeasured (no weights here).
 DEFAULT_THRESHOLDS = {"embedded": 0.15, "clip": 0.15}
+
+# The category check (`segment.CategoryCheck`): the winner must also look like the
+# category the prompt names among the object library's names. Embedded, on held-out
+# scenes at threshold 0.15 (the winning candidate of each prompt scored offline; seeds
+# 1-30: 89 views, 178 named, 64 paraphrase, 1780 absent-object prompts, "the {name}" for
+# every category not in the scene; seeds 31-80 in brackets, 150 views):
+#   check                         named found     paraphrase found  absent object accepted
+#   off                           92.7 (95.3) %   82.8 (87.0) %     40.0 (36.7) %
+#   text 0.1, vision 0.04, 0.03   92.7 (95.3) %   82.8 (87.0) %     18.0 (17.6) %
+#   text 0.1, vision 0.02, 0.03   90.4 (94.7) %   81.2 (87.0) %      9.8 (9.6) %
+# (temperatures of the prompt's and the winner's softmax over the captions, minimum
+# agreement; the named figures here score the winning cluster before parts are merged).
+# The first setting, the default, costs nothing on present objects; through
+# benchmarks/perception.py (seeds 1-30, the whole `segment`): named 96.6 %, paraphrase
+# 85.9 % (as without the check), absent accepted 18.0 % (40.0 % without). CLIP's is off by
+# default: CLIP is open-vocabulary, and a check against the library's names would refuse
+# objects the library does not know.
+CATEGORY_CHECK_DEFAULTS = {"embedded": True, "clip": False}
+CATEGORY_TEXT_TEMPERATURE = 0.1
+CATEGORY_VISION_TEMPERATURE = 0.04
+CATEGORY_MIN_AGREEMENT = 0.03
+
+_SWITCH = {"on": True, "1": True, "true": True, "off": False, "0": False, "false": False}
 
 _SETTINGS = {
     # name -> (flag, environment variable, help)
@@ -48,6 +72,12 @@ _SETTINGS = {
         "LENSDFF_SELECT_THRESHOLD",
         "minimum prompt similarity of the chosen object (default: the backend's own)",
     ),
+    "category_check": (
+        "--category-check",
+        "LENSDFF_CATEGORY_CHECK",
+        "on/off: the chosen object must look like the prompt's library category "
+        "(default: on for embedded, off for clip)",
+    ),
 }
 
 
@@ -58,6 +88,7 @@ class PerceptionConfig:
     device: str = "cpu"
     segmenter: str = "geometric"
     threshold: float | None = None
+    category_check: bool | None = None  # None: the backend's default
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -77,6 +108,12 @@ class PerceptionConfig:
     def select_threshold(self) -> float:
         return self.threshold if self.threshold is not None else DEFAULT_THRESHOLDS[self.backend]
 
+    @property
+    def checks_category(self) -> bool:
+        if self.category_check is not None:
+            return self.category_check
+        return CATEGORY_CHECK_DEFAULTS[self.backend]
+
     @classmethod
     def from_env(
         cls, args: argparse.Namespace | None = None, env: dict[str, str] | None = None
@@ -89,12 +126,19 @@ class PerceptionConfig:
 
         threshold = get("threshold")
         weights = get("weights")
+        category_check = get("category_check")
+        if category_check is not None and category_check.lower() not in _SWITCH:
+            raise ValueError(
+                f"LENSDFF_CATEGORY_CHECK / --category-check must be on or off, "
+                f"not {category_check!r}"
+            )
         return cls(
             backend=get("backend") or cls.backend,
             weights=Path(weights).expanduser() if weights else None,
             device=get("device") or cls.device,
             segmenter=get("segmenter") or cls.segmenter,
             threshold=float(threshold) if threshold is not None else None,
+            category_check=_SWITCH[category_check.lower()] if category_check is not None else None,
         )
 
 

@@ -89,6 +89,48 @@ class SegmentConfig:
 DEFAULT_CONFIG = SegmentConfig()
 
 
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    shifted = np.exp(logits - logits.max())
+    return shifted / shifted.sum()
+
+
+@dataclass(frozen=True)
+class CategoryCheck:
+    """The winner must look like what the prompt names, not like another known category.
+
+    A cosine threshold alone lets a prompt for an absent object pick whatever the view
+    holds (the best cluster always resembles some prompt a little). With a closed
+    vocabulary (the object library's category names), both sides become a distribution
+    over categories: the prompt's `softmax(captions @ prompt / text_temperature)` and
+    the winner's `softmax(captions @ pooled / vision_temperature)`; their inner product,
+    the chance that both name the same category, must reach `min_agreement`.
+    Paraphrases pass because the text model maps them near their category's caption.
+    Values measured in `services/perception/config.py`.
+    """
+
+    names: tuple[str, ...]  # (R,) category names
+    captions: np.ndarray  # (R, D) unit text features of "a {name}"
+    text_temperature: float
+    vision_temperature: float
+    min_agreement: float
+
+    def __post_init__(self) -> None:
+        if self.captions.ndim != 2 or len(self.captions) != len(self.names) or not self.names:
+            raise ValueError(
+                f"captions must be (R, D) with one row per name: {self.captions.shape} "
+                f"for {len(self.names)} names"
+            )
+
+    def judge(self, prompt: np.ndarray, pooled: np.ndarray) -> tuple[float, str]:
+        """(agreement, the category `pooled (D,)` looks most like) for `prompt (D,)`."""
+        looks = self.captions @ pooled  # (R,)
+        agreement = float(
+            _softmax(self.captions @ prompt / self.text_temperature)
+            @ _softmax(looks / self.vision_temperature)
+        )
+        return agreement, self.names[int(np.argmax(looks))]
+
+
 # ---- data -------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RGBDView:
@@ -582,6 +624,7 @@ def segment(
     threshold: float | None = None,
     segmenter: str | Segmenter = DEFAULT_SEGMENTER,
     voxel_size_m: float | None = None,
+    category_check: CategoryCheck | None = None,
 ) -> Segmentation:
     """The object of one RGB-D view that `prompt_feature (D,)` describes best.
 
@@ -592,8 +635,12 @@ def segment(
     `voxel_size_m`, the output cloud keeps one point per voxel: the mean point, the features
     and colour of the voxel's first pixel, normals estimated on the downsampled points.
 
+    With `category_check`, the winner must also look like the category the prompt names
+    (see `CategoryCheck`).
+
     Raises `BadRequestError` for malformed arrays, `NotFoundError` when the view has no
-    candidate or none reaches the threshold (`details`: "best_score", "scores").
+    candidate, none reaches the threshold, or the winner fails the category check
+    (`details`: "best_score", "scores"; "looks_like", "category_agreement").
     """
     timings_s: dict[str, float] = {}
     start = time.perf_counter()
@@ -622,12 +669,14 @@ def segment(
         else:
             dense_crops = [backend.encode_crop(view.rgb, box) for box in boxes]
     scores: list[float] = []
+    pooled: list[np.ndarray] = []  # (D,) unit mean feature of each candidate
     with _timed(timings_s, "pool"):
         for candidate, dense in zip(candidates, dense_crops, strict=True):
             # An even subsample scores as well as all pixels; only the winner needs them all.
             step = max(1, -(-len(candidate.uv) // config.score_max_pixels))
             features = dense.sample(candidate.uv[::step])  # (<= score_max_pixels, D)
-            scores.append(float(normalize(features.mean(axis=0)) @ prompt))
+            pooled.append(normalize(features.mean(axis=0)))
+            scores.append(float(pooled[-1] @ prompt))
     best = int(np.argmax(scores))
     if scores[best] < threshold:
         raise NotFoundError(
@@ -635,6 +684,22 @@ def segment(
             f"below the threshold {threshold:.3f}; try another view",
             details={"best_score": scores[best], "scores": scores, "threshold": threshold},
         )
+    if category_check is not None:
+        agreement, looks_like = category_check.judge(prompt, pooled[best])
+        if agreement < category_check.min_agreement:
+            raise NotFoundError(
+                f"no object in the view matches the prompt: the best candidate (score "
+                f"{scores[best]:.3f}) looks like a {looks_like}, and its category agrees with "
+                f"the prompt's only {agreement:.3f} (below {category_check.min_agreement:g}); "
+                "try another view",
+                details={
+                    "best_score": scores[best],
+                    "scores": scores,
+                    "threshold": threshold,
+                    "looks_like": looks_like,
+                    "category_agreement": agreement,
+                },
+            )
 
     with _timed(timings_s, "merge"):
         members = _merge_parts(candidates, scores, best, threshold, config)

@@ -5,7 +5,8 @@ Verbs (contracts in `lensdff.shared.verbs`):
 - `observe`: one view + prompt -> the prompted object's cloud with raw per-point vision
   features (float16 on the wire), its mask and box, the prompt's language feature, the
   score of every candidate and the time per stage; `not_found` (with the best score) when
-  no object in the view matches the prompt well enough, so the caller takes the next view.
+  no object in the view matches the prompt well enough (or, with the category check, the
+  best one looks like another library category), so the caller takes the next view.
 """
 
 from __future__ import annotations
@@ -18,9 +19,15 @@ import time
 from collections.abc import Sequence
 
 import numpy as np
-from lensdff.perception.backend import VisionLanguageBackend, load_backend
-from lensdff.perception.config import PerceptionConfig, add_perception_arguments
-from lensdff.perception.segment import make_segmenter, segment
+from lensdff.perception.backend import VisionLanguageBackend, load_backend, normalize
+from lensdff.perception.config import (
+    CATEGORY_MIN_AGREEMENT,
+    CATEGORY_TEXT_TEMPERATURE,
+    CATEGORY_VISION_TEMPERATURE,
+    PerceptionConfig,
+    add_perception_arguments,
+)
+from lensdff.perception.segment import CategoryCheck, make_segmenter, segment
 from lensdff.shared.config import RuntimeSettings
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.messages import (
@@ -31,6 +38,7 @@ from lensdff.shared.messages import (
     TextRequest,
 )
 from lensdff.shared.runtime import Service, run_service
+from lensdff.shared.sim.objects import default_library
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +48,19 @@ def check_prompt(prompt: str) -> str:
     if not text:
         raise BadRequestError("the prompt is empty (only whitespace): name the object to find")
     return text
+
+
+def library_category_check(backend: VisionLanguageBackend) -> CategoryCheck:
+    """The category check against every name of the object library (user catalogues in
+    `LENSDFF_OBJECT_CATALOGUES` included), with the measured defaults."""
+    names = tuple(default_library().names())
+    return CategoryCheck(
+        names=names,
+        captions=normalize(backend.encode_text([f"a {name}" for name in names])),
+        text_temperature=CATEGORY_TEXT_TEMPERATURE,
+        vision_temperature=CATEGORY_VISION_TEMPERATURE,
+        min_agreement=CATEGORY_MIN_AGREEMENT,
+    )
 
 
 class PerceptionService(Service):
@@ -53,6 +74,9 @@ class PerceptionService(Service):
             self.config.backend, self.config.weights, self.config.device
         )
         self.segmenter = make_segmenter(self.config.segmenter)
+        self.category_check = (
+            library_category_check(self.backend) if self.config.checks_category else None
+        )
         # Torch modules are not guaranteed re-entrant; one forward pass at a time.
         self._model_lock = threading.Lock()
         log.info(
@@ -74,6 +98,11 @@ class PerceptionService(Service):
             "feature_dim": str(self.backend.feature_dim),
             "device": self.backend.device,
             "segmenter": self.config.segmenter,
+            "category_check": (
+                f"on ({len(self.category_check.names)} library names)"
+                if self.category_check is not None
+                else "off"
+            ),
         }
 
     def embed_text(self, request: TextRequest) -> TextFeatures:
@@ -99,6 +128,7 @@ class PerceptionService(Service):
                 threshold=self.config.select_threshold,
                 segmenter=self.segmenter,
                 voxel_size_m=request.voxel_m,
+                category_check=self.category_check,
             )
         order = np.argsort(found.scores)[::-1]
         timings = {"text": text_s, **found.timings_s, "total": time.perf_counter() - started}

@@ -7,6 +7,7 @@ import pytest
 from lensdff.perception.config import DEFAULT_THRESHOLDS
 from lensdff.perception.embedded import load_embedded_backend
 from lensdff.perception.segment import segment
+from lensdff.perception.service import library_category_check
 from lensdff.shared.errors import NotFoundError
 from lensdff.shared.sim.camera import render_ground_truth_mask, render_observation, test_views
 from lensdff.shared.sim.scene import build_world, direct_client, make_scene
@@ -73,3 +74,47 @@ def test_named_objects_are_found_in_held_out_views(backend) -> None:  # type: ig
             hits += _iou(found.mask, truth) >= 0.5
             assert found.features.shape == (len(found.points_world), backend.feature_dim)
     assert total >= 6 and hits / total >= 0.75
+
+
+def test_the_category_check_refuses_absent_objects_and_keeps_present_ones(backend) -> None:  # type: ignore[no-untyped-def]
+    """Prompts naming an object the scene lacks: the cosine threshold alone accepts many
+    (the best cluster always resembles something); the library category check, on by
+    default for the embedded backend, refuses most, and finds every present object the
+    threshold alone finds."""
+    check = library_category_check(backend)
+    present_hits = {"off": 0, "on": 0}
+    absent_accepted = {"off": 0, "on": 0}
+    absent_total = 0
+    for seed in (3, 4, 5):
+        scene = make_scene(seed, n_objects=3)
+        in_scene = {item.category for item in scene.objects}
+        absent = [f"the {name}" for name in check.names if name not in in_scene][seed % 3 :: 3]
+        for target in scene.objects:
+            _, view, truth = _view(seed, target.name)
+            if truth.sum() < 300:
+                continue
+            arrays = (view.rgb, view.depth_m, view.K, view.T_world_camera)
+            prompts = [f"the {target.category}", *absent]
+            features = backend.encode_text(prompts)
+            absent_total += len(absent)
+            for mode, category_check in (("off", None), ("on", check)):
+                for i, feature in enumerate(features):
+                    try:
+                        found = segment(
+                            *arrays,
+                            feature,
+                            backend,
+                            threshold=DEFAULT_THRESHOLDS["embedded"],
+                            category_check=category_check,
+                        )
+                    except NotFoundError as error:
+                        if category_check is not None and "looks like" in error.message:
+                            assert error.details["looks_like"] in check.names
+                        continue
+                    if i == 0:
+                        present_hits[mode] += _iou(found.mask, truth) >= 0.5
+                    else:
+                        absent_accepted[mode] += 1
+    assert present_hits["on"] == present_hits["off"] >= 6
+    assert absent_accepted["on"] <= 0.6 * absent_accepted["off"]
+    assert absent_accepted["on"] / absent_total <= 0.3

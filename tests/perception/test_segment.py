@@ -9,14 +9,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from functools import cache
+from pathlib import Path
 
 import numpy as np
 import pytest
 from lensdff.perception.backend import DenseFeatures, VisionLanguageBackend, normalize
+from lensdff.perception.config import PerceptionConfig
 from lensdff.perception.segment import (
     DEFAULT_CONFIG,
     SEGMENTERS,
     Candidate,
+    CategoryCheck,
     GeometricSegmenter,
     RGBDView,
     SegmentConfig,
@@ -395,6 +398,42 @@ def test_a_colour_prompt_picks_the_object_of_that_colour() -> None:
         assert iou(result.mask, view.truth.mask(name)) >= 0.5, (name, colour, result.scores)
 
 
+def test_the_category_check_refuses_a_winner_that_looks_like_another_category() -> None:
+    view = rendered(1000, 0)  # frying pan, gum package, mustard bottle: blue, green, red
+    backend = ColourBackend()
+    check = CategoryCheck(
+        names=PALETTE_NAMES,
+        captions=backend.encode_text(list(PALETTE_NAMES)),
+        text_temperature=0.1,
+        vision_temperature=0.04,
+        min_agreement=0.03,
+    )
+    colours = {
+        name: PALETTE_NAMES[int(np.argmax(colour_features(rgb.astype(np.uint8))))]
+        for name in view.visible()
+        for rgb in [view.observation.rgb[view.truth.mask(name)].mean(0)]
+    }
+    name, colour = next(iter(colours.items()))
+    present = backend.encode_text([f"the {colour} object"])[0]
+    found = segment(*view.arrays, present, backend, threshold=0.5, category_check=check)
+    assert iou(found.mask, view.truth.mask(name)) >= 0.5
+    # A colour no object has: at threshold 0 some object still wins on cosine.
+    missing = next(c for c in ("pink", "white", "yellow", "black") if c not in colours.values())
+    absent = backend.encode_text([f"the {missing} object"])[0]
+    segment(*view.arrays, absent, backend, threshold=0.0)
+    with pytest.raises(NotFoundError, match="looks like a") as caught:
+        segment(*view.arrays, absent, backend, threshold=0.0, category_check=check)
+    details = caught.value.details
+    assert details["looks_like"] in colours.values()
+    assert details["category_agreement"] < check.min_agreement
+    assert details["best_score"] == pytest.approx(max(details["scores"]))
+
+
+def test_a_category_check_needs_one_caption_per_name() -> None:
+    with pytest.raises(ValueError, match="one row per name"):
+        CategoryCheck(("mug", "bowl"), np.eye(3, 4), 0.1, 0.04, 0.03)
+
+
 # ---- the segmenter registry --------------------------------------------------------------------
 class TruthSegmenter:
     """A stand-in for a SAM-family segmenter: proposes the simulator's own object masks."""
@@ -503,3 +542,17 @@ def test_bad_voxel_size_is_a_bad_request() -> None:
 
 def test_the_colour_backend_honours_the_contract() -> None:
     assert isinstance(ColourBackend(), VisionLanguageBackend)
+
+
+def test_the_category_check_setting() -> None:
+    assert PerceptionConfig.from_env(env={}).checks_category  # embedded: on
+    assert not PerceptionConfig(backend="clip", weights=Path("w")).checks_category
+    assert not PerceptionConfig.from_env(env={"LENSDFF_CATEGORY_CHECK": "off"}).checks_category
+    clip_on = {
+        "LENSDFF_VL_BACKEND": "clip",
+        "LENSDFF_VL_WEIGHTS": "w",
+        "LENSDFF_CATEGORY_CHECK": "on",
+    }
+    assert PerceptionConfig.from_env(env=clip_on).checks_category
+    with pytest.raises(ValueError, match="must be on or off"):
+        PerceptionConfig.from_env(env={"LENSDFF_CATEGORY_CHECK": "maybe"})
