@@ -12,6 +12,7 @@ Everything crosses Zenoh exactly as it would across hosts.
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 import time
 from collections.abc import Sequence
@@ -28,6 +29,7 @@ from lensdff.shared.pipeline.bench import (
     run_benchmark,
 )
 from lensdff.shared.pipeline.failures import DemoFailures, failure_key
+from lensdff.shared.pipeline.figures import field_pictures
 from lensdff.shared.pipeline.plan import TEST_SCENES, DemoScene, DemoSpec, demo_specs
 from lensdff.shared.pipeline.record import (
     NoHoldingGraspError,
@@ -222,25 +224,34 @@ def run(args: argparse.Namespace, *, main_job: bool) -> int:
     if unknown:
         raise ValueError(f"unknown methods {sorted(unknown)}; choose from {', '.join(ALL_METHODS)}")
     layouts = tuple(range(args.layouts)) if args.layouts else (FULL_LAYOUTS if args.full else (0,))
+    draw = "lensdff" in methods and not getattr(args, "no_pictures", False)
     stack, started_here = _stack_for(args.run_dir or default_run_dir())
+    fields: list[Path] = []
     try:
         with stack.connect() as client:
             for note in ensure_demos(client, full=args.full, retry_failed=args.retry_demos):
                 print(note, flush=True)
             result = benchmark(client, methods, layouts, args.grasps)
+            if draw:  # the fields are asked of the services, so while the stack is up
+                fields = field_pictures(client, result, args.out)
     finally:
         if started_here and not getattr(args, "keep_stack", False):
             stack.down()
-    pictures = []
-    if "lensdff" in result.methods() and not getattr(args, "no_pictures", False):
-        pictures = grasp_pictures(result, args.out)
-    report = write_report(result, args.out, pictures)
+    pictures = grasp_pictures(result, args.out) if draw else []
+    report = write_report(result, args.out, pictures, fields, command=_command_line())
     if args.json is not None:
         result.write_json(args.json)
     print(success_table(result))
     print(f"report: {report}")
     print(summary_line(result))
     return 0
+
+
+def _command_line() -> str:
+    """How this process was started, as a user would type it."""
+    program = Path(sys.argv[0])
+    head = ["lensdff"] if program.name == "lensdff" else ["python", str(program)]
+    return shlex.join([*head, *sys.argv[1:]])
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,13 +1,80 @@
-"""The benchmark report: a Markdown file with the success table, per-target outcomes and
-stage timings, and a bar chart of the success table (PNG)."""
+"""The benchmark report: `results.md` and `index.html` (static, opens from disk) with the
+success table beside the paper's, the findings, stage timings and every target's outcome;
+a bar chart of the methods (PNG); per target, a picture of what perception segmented and
+of the feature fields before and after alignment (`figures.py`) and one of the best grasp;
+the machine it ran on and the command that reproduces it."""
 
 from __future__ import annotations
 
+import html
+import os
+import platform
 import statistics
 from pathlib import Path
 
 import numpy as np
 from lensdff.shared.pipeline.bench import BUCKETS, BenchmarkResult
+
+
+def picture_name(kind: str, scene_seed: int, target: str) -> str:
+    """File name of a per-target picture (`kind`: "grasp" or "fields")."""
+    return f"{kind}-{scene_seed}-{target.replace(' ', '_')}.png"
+
+
+# The paper's simulation table (Isaac Sim, 120 grasps per method; design notes, section 3):
+# held > 3 / 2 / 1 / 0 s, in %; ablations are published for > 3 s only (None: not given).
+PAPER_ROWS: tuple[tuple[str, str, tuple[float | None, ...]], ...] = (
+    ("sampler", "normal-based sampler only", (2.5, 2.5, 2.5, 7.5)),
+    ("none", "no alignment", (0.0, None, None, None)),
+    ("enhance", "+ language enhancement", (34.2, None, None, None)),
+    (
+        "lensdff",
+        "LensDFF (+ test-time alignment; multi-view demo, single-view test)",
+        (40.8, 40.8, 41.7, 85.0),
+    ),
+    ("lensdff_single_view_demo", "single-view demo + single-view test", (30.0, None, None, None)),
+    ("lensdff_multiview", "multi-view demo + multi-view test", (22.5, None, None, None)),
+    (
+        "lensdff_collision",
+        "LensDFF + collision penalty (not in the paper)",
+        (None, None, None, None),
+    ),
+)
+
+
+def paper_table(result: BenchmarkResult) -> str:
+    """This run's success beside the paper's, in the paper's row order."""
+    header = ["method", "paper's name"]
+    header += [f"held > {b} s" for b in BUCKETS] + [f"paper > {b} s" for b in BUCKETS]
+    lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
+    ran = set(result.methods())
+    for method, name, paper in PAPER_ROWS:
+        if method not in ran:
+            continue
+        ours = [f"{100 * result.fraction(method, b):.1f} %" for b in BUCKETS]
+        theirs = ["" if v is None else f"{v:.1f} %" for v in paper]
+        lines.append(f"| {method} | {name} | " + " | ".join(ours + theirs) + " |")
+    return "\n".join(lines)
+
+
+def machine_description() -> str:
+    """The machine the run is on: OS, CPU count, memory, Python, torch and its device."""
+    import psutil
+
+    parts = [
+        platform.platform(),
+        f"{os.cpu_count()} CPUs",
+        f"{psutil.virtual_memory().total / 2**30:.0f} GiB RAM",
+        f"Python {platform.python_version()}",
+    ]
+    try:
+        import torch
+
+        gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+        parts.append(f"torch {torch.__version__} ({gpu})")
+    except ImportError:
+        parts.append("no torch")
+    return ", ".join(parts)
 
 
 def success_table(result: BenchmarkResult) -> str:
@@ -108,7 +175,7 @@ def grasp_pictures(
         for name in ("T_world_palm", "joints_pre_rad", "joints_target_rad"):
             fields[name] = np.asarray(fields[name], dtype=np.float64)
         grasp = Grasp.model_validate(fields)
-        name = f"grasp-{outcome.scene_seed}-{outcome.target.replace(' ', '_')}.png"
+        name = picture_name("grasp", outcome.scene_seed, outcome.target)
         scene = result.scenes[outcome.scene_seed]
         paths.append(render_grasp_png(scene, outcome.target, grasp, out_dir / name, 480, 360))
     return paths
@@ -156,17 +223,33 @@ def findings(result: BenchmarkResult) -> list[str]:
 
 
 def write_report(
-    result: BenchmarkResult, out_dir: Path, pictures: list[Path] | None = None
+    result: BenchmarkResult,
+    out_dir: Path,
+    pictures: list[Path] | None = None,
+    field_pictures: list[Path] | None = None,
+    command: str | None = None,
 ) -> Path:
+    """Write `results.md`, `index.html`, `success.png` and `benchmark.json` to `out_dir`;
+    returns the path of `results.md`. `pictures` (best grasps) and `field_pictures`
+    (feature fields) are PNGs in `out_dir` named by `picture_name`."""
     out_dir.mkdir(parents=True, exist_ok=True)
     chart = out_dir / "success.png"
     success_chart(result, chart)
     result.write_json(out_dir / "benchmark.json")
+    machine = machine_description()
+    run_line = (
+        f"Layouts: {result.layouts}; {result.num_grasps} grasps per target; "
+        f"wall time {result.wall_s:.0f} s."
+    )
+    per_target = _per_target_pictures(result, pictures or [], field_pictures or [])
     parts = [
         "# LensDFF simulation benchmark",
         "",
-        f"Layouts: {result.layouts}; {result.num_grasps} grasps per target; "
-        f"wall time {result.wall_s:.0f} s.",
+        run_line,
+        "",
+        f"Machine: {machine}.",
+        "",
+        f"Reproduce: `{command}`" if command else "",
         "",
         "![success](success.png)",
         "",
@@ -174,7 +257,11 @@ def write_report(
         "",
         *[f"- {line}" for line in findings(result)],
         "",
-        "## Success (fraction of grasps held longer than each duration)",
+        "## Against the paper (fraction of grasps held longer than each duration)",
+        "",
+        paper_table(result),
+        "",
+        "## Success with the spread over layouts",
         "",
         success_table(result),
         "",
@@ -186,9 +273,99 @@ def write_report(
         "",
         target_table(result),
     ]
-    if pictures:
-        parts += ["", "## Best grasp of each target (lowest energy, fingers closed)", ""]
-        parts += [f"![{p.stem}]({p.name})" for p in pictures]
-    report = out_dir / "report.md"
+    if per_target:
+        parts += ["", "## Each target (lensdff, first layout)", ""]
+        for title, images in per_target:
+            parts += [f"### {title}", "", *[f"![{p.stem}]({p.name})" for p in images], ""]
+    report = out_dir / "results.md"
     report.write_text("\n".join(parts) + "\n")
+    _write_html(result, out_dir / "index.html", run_line, machine, command, per_target)
     return report
+
+
+def _per_target_pictures(
+    result: BenchmarkResult, pictures: list[Path], field_pictures: list[Path]
+) -> list[tuple[str, list[Path]]]:
+    """(title, [fields picture, grasp picture]) per target that has either, in run order."""
+    by_name = {p.name: p for p in [*field_pictures, *pictures]}
+    sections = []
+    seen = set()
+    for outcome in result.outcomes:
+        key = (outcome.scene_seed, outcome.target)
+        if key in seen:
+            continue
+        images = [
+            by_name[name]
+            for kind in ("fields", "grasp")
+            if (name := picture_name(kind, *key)) in by_name
+        ]
+        if images:
+            seen.add(key)
+            sections.append((f"{outcome.target} (scene {outcome.scene_seed})", images))
+    return sections
+
+
+def _markdown_table_html(table: str) -> str:
+    """One of this module's Markdown tables as an HTML table."""
+    rows = [
+        [html.escape(cell.strip()) for cell in line.strip().strip("|").split("|")]
+        for line in table.splitlines()
+        if not line.startswith("|---")
+    ]
+    head = "".join(f"<th>{cell}</th>" for cell in rows[0])
+    body = "".join(
+        "<tr>" + "".join(f"<td>{cell}</td>" for cell in row) + "</tr>" for row in rows[1:]
+    )
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+_STYLE = """
+body { font-family: sans-serif; max-width: 1250px; margin: 2em auto; color: #222; }
+table { border-collapse: collapse; margin: 1em 0; font-size: 0.85em; }
+th, td { border: 1px solid #bbb; padding: 0.25em 0.6em; text-align: left; }
+th { background: #eee; }
+img { max-width: 100%; border: 1px solid #ddd; margin: 0.3em 0; }
+code { background: #f4f4f4; padding: 0.1em 0.3em; }
+"""
+
+
+def _write_html(
+    result: BenchmarkResult,
+    path: Path,
+    run_line: str,
+    machine: str,
+    command: str | None,
+    per_target: list[tuple[str, list[Path]]],
+) -> None:
+    e = html.escape
+    parts = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        "<title>LensDFF simulation benchmark</title>",
+        f"<style>{_STYLE}</style></head><body>",
+        "<h1>LensDFF simulation benchmark</h1>",
+        f"<p>{e(run_line)}</p>",
+        f"<p>Machine: {e(machine)}.</p>",
+        f"<p>Reproduce: <code>{e(command)}</code></p>" if command else "",
+        '<img src="success.png" alt="success by method">',
+        "<h2>Findings</h2><ul>",
+        *[f"<li>{e(line)}</li>" for line in findings(result)],
+        "</ul>",
+        "<h2>Against the paper (fraction of grasps held longer than each duration)</h2>",
+        _markdown_table_html(paper_table(result)),
+        "<h2>Success with the spread over layouts</h2>",
+        _markdown_table_html(success_table(result)),
+        "<h2>Median time per stage (s)</h2>",
+        _markdown_table_html(stage_table(result)),
+    ]
+    if per_target:
+        parts.append("<h2>Each target (lensdff, first layout)</h2>")
+        for title, images in per_target:
+            parts.append(f"<h3>{e(title)}</h3>")
+            parts += [f'<img src="{e(p.name)}" alt="{e(p.stem)}">' for p in images]
+    parts += [
+        "<h2>Targets</h2>",
+        _markdown_table_html(target_table(result)),
+        "</body></html>",
+    ]
+    path.write_text("\n".join(p for p in parts if p) + "\n")

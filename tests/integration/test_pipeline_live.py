@@ -143,6 +143,7 @@ def test_grasp_names_perception_when_it_is_down(private_stack: LocalStack) -> No
 
 def test_benchmark_runs_a_scene_and_writes_the_report(client: Client, tmp_path) -> None:  # type: ignore[no-untyped-def]
     from lensdff.shared.pipeline.bench import run_benchmark
+    from lensdff.shared.pipeline.figures import field_pictures
     from lensdff.shared.pipeline.plan import TEST_SCENES
     from lensdff.shared.pipeline.report import grasp_pictures, write_report
 
@@ -157,8 +158,21 @@ def test_benchmark_runs_a_scene_and_writes_the_report(client: Client, tmp_path) 
         assert (outcome.error is None) == (len(outcome.held_s) == 2)
         assert outcome.error is None or outcome.error.startswith("not_found")
     pictures = grasp_pictures(result, tmp_path)
-    report = write_report(result, tmp_path, pictures).read_text()
+    fields = field_pictures(client, result, tmp_path)
+    assert 1 <= len(fields) <= 3 and all(p.stat().st_size > 20_000 for p in fields)
+    report = write_report(result, tmp_path, pictures, fields, command="lensdff run").read_text()
     assert "| lensdff |" in report and 1 <= len(pictures) <= 3
+    assert "![fields-2000-soup_can](fields-2000-soup_can.png)" in report
+    # The success table parses: one row for the method, a percentage in every bucket.
+    row = next(
+        line
+        for line in report.splitlines()
+        if line.startswith("| lensdff | ") and "±" not in line and "LensDFF" not in line
+    )
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert all(c.endswith(" %") and 0 <= float(c[:-2]) <= 100 for c in cells[1:5])
+    page = (tmp_path / "index.html").read_text()
+    assert 'src="fields-2000-soup_can.png"' in page and 'src="grasp-2000-soup_can.png"' in page
 
 
 def _cli(stack: LocalStack, *args: str, timeout_s: float = 300):  # type: ignore[no-untyped-def]

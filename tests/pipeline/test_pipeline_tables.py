@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 from lensdff.distill.service import read_tau_file, write_tau_file
 from lensdff.shared.errors import BadRequestError
@@ -56,9 +58,19 @@ def test_the_report_has_the_table_the_chart_and_the_json(tmp_path: Path) -> None
         num_grasps=2,
         wall_s=2.0,
     )
-    report = write_report(result, tmp_path)
+    report = write_report(result, tmp_path, command="lensdff benchmark --layouts 2")
+    assert report.name == "results.md"
     text = report.read_text()
     assert "| lensdff | 75.0 % ± 35.4" in text
+    # Beside the paper: this run's 75.0 % held > 3 s, then the paper's 40.8 %.
+    paper_row = next(line for line in text.splitlines() if line.startswith("| lensdff | LensDFF"))
+    cells = [c.strip() for c in paper_row.strip("|").split("|")]
+    assert cells[2] == "75.0 %" and cells[6] == "40.8 %" and cells[9] == "85.0 %"
+    assert "Machine: " in text and f"{os.cpu_count()} CPUs" in text
+    assert "`lensdff benchmark --layouts 2`" in text
+    page = (tmp_path / "index.html").read_text()
+    assert page.startswith("<!DOCTYPE html>") and "<td>75.0 % ± 35.4</td>" in page
+    assert 'src="success.png"' in page and "lensdff benchmark --layouts 2" in page
     assert (tmp_path / "success.png").stat().st_size > 1000
     data = json.loads((tmp_path / "benchmark.json").read_text())
     assert data["summary"]["lensdff"]["by_layout_held_over_3s"] == [0.5, 1.0]
@@ -117,6 +129,7 @@ def test_grasp_pictures_are_written_for_the_best_grasps(tmp_path: Path) -> None:
     (picture,) = grasp_pictures(result, tmp_path)
     assert picture.exists() and picture.stat().st_size > 5000
     assert "grasp-3-soup_can" in write_report(result, tmp_path, [picture]).read_text()
+    assert 'src="grasp-3-soup_can.png"' in (tmp_path / "index.html").read_text()
 
 
 def test_findings_say_plainly_what_is_not_met() -> None:
@@ -137,3 +150,20 @@ def test_findings_say_plainly_what_is_not_met() -> None:
     assert "50.0 % (does NOT meet the target of 60 %" in text
     assert "2.00x (does NOT meet the target of 10x)" in text
     assert "NOT strictly ordered" in text
+
+
+def test_figure_helpers_project_and_colour_consistently() -> None:
+    from lensdff.shared.pipeline.figures import project, shared_pca_colours
+
+    K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
+    T_world_camera = np.eye(4)
+    T_world_camera[:3, 3] = [0.1, -0.2, 0.5]
+    points = np.array([[0.1, -0.2, 1.5], [0.2, -0.2, 1.5]])  # on the axis, then 0.1 m right
+    np.testing.assert_allclose(project(points, K, T_world_camera), [[320, 240], [380, 240]])
+    rng = np.random.default_rng(0)
+    test, demo = rng.normal(size=(50, 8)), rng.normal(size=(30, 8))
+    demo[:5] = test[:5]  # the same features must get the same colour on both sides
+    test_rgb, demo_rgb = shared_pca_colours(test, demo)
+    assert test_rgb.shape == (50, 3) and demo_rgb.shape == (30, 3)
+    assert test_rgb.min() >= 0 and test_rgb.max() <= 1
+    np.testing.assert_allclose(test_rgb[:5], demo_rgb[:5])
