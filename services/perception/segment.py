@@ -573,15 +573,20 @@ def _merge_parts(
     best: int,
     threshold: float,
     config: SegmentConfig,
+    eligible: Callable[[int], bool] | None = None,
 ) -> list[int]:
-    """The winner and every candidate that scores at least `merge_score_ratio` of it and
-    whose mask touches a member's mask in the image (within
+    """The winner and every candidate that scores at least `merge_score_ratio` of it (and
+    is `eligible`, when given) and whose mask touches a member's mask in the image (within
     `merge_gap_px`), grown transitively. Occlusion splits one object at a depth jump, so
     the pieces are far apart in 3D but adjacent in the image."""
     from scipy.ndimage import binary_dilation
 
     floor = config.merge_score_ratio * scores[best]
-    pending = [i for i in range(len(candidates)) if i != best and scores[i] >= floor]
+    pending = [
+        i
+        for i in range(len(candidates))
+        if i != best and scores[i] >= floor and (eligible is None or eligible(i))
+    ]
     members = [best]
     if not pending:
         return members
@@ -636,7 +641,7 @@ def segment(
     and colour of the voxel's first pixel, normals estimated on the downsampled points.
 
     With `category_check`, the winner must also look like the category the prompt names
-    (see `CategoryCheck`).
+    (see `CategoryCheck`), and so must each neighbour merged into it.
 
     Raises `BadRequestError` for malformed arrays, `NotFoundError` when the view has no
     candidate, none reaches the threshold, or the winner fails the category check
@@ -701,8 +706,21 @@ def segment(
                 },
             )
 
+    def same_category(i: int) -> bool:
+        # A neighbour joins only if it, too, looks like what the prompt names: a soup can
+        # standing against a sugar box scores well enough on its own to be merged in.
+        assert category_check is not None
+        return category_check.judge(prompt, pooled[i])[0] >= category_check.min_agreement
+
     with _timed(timings_s, "merge"):
-        members = _merge_parts(candidates, scores, best, threshold, config)
+        members = _merge_parts(
+            candidates,
+            scores,
+            best,
+            threshold,
+            config,
+            eligible=same_category if category_check is not None else None,
+        )
     if len(members) == 1:
         winner, dense = candidates[best], dense_crops[best]
     else:

@@ -118,3 +118,43 @@ def test_the_category_check_refuses_absent_objects_and_keeps_present_ones(backen
     assert present_hits["on"] == present_hits["off"] >= 6
     assert absent_accepted["on"] <= 0.6 * absent_accepted["off"]
     assert absent_accepted["on"] / absent_total <= 0.3
+
+
+def test_a_neighbour_of_another_category_is_not_merged_in(backend) -> None:  # type: ignore[no-untyped-def]
+    # The benchmark's second layout of its first scene: the soup can stands against the
+    # sugar box, which scores well enough for "the soup can" to pass the merge ratio.
+    scene = make_scene(2100, ["soup can", "sugar box", "plum"], n_objects=3)
+    with direct_client() as client_id:
+        build_world(scene, client_id)
+        T_world_camera = test_views(scene, "soup can")[0]
+        view = render_observation(client_id, T_world_camera)
+        truth = render_ground_truth_mask(client_id, T_world_camera).mask("soup can")
+    arrays = (view.rgb, view.depth_m, view.K, view.T_world_camera)
+    feature = backend.encode_text(["the soup can"])[0]
+    threshold = DEFAULT_THRESHOLDS["embedded"]
+    merged = segment(*arrays, feature, backend, threshold=threshold)
+    assert _iou(merged.mask, truth) < 0.5  # the box swallowed the can
+    checked = segment(
+        *arrays,
+        feature,
+        backend,
+        threshold=threshold,
+        category_check=library_category_check(backend),
+    )
+    assert _iou(checked.mask, truth) >= 0.9
+
+
+def test_parts_of_one_object_are_still_merged_with_the_check(backend) -> None:  # type: ignore[no-untyped-def]
+    _, view, truth = _view(1, "teddy bear")
+    feature = backend.encode_text(["the teddy bear"])[0]
+    found = segment(
+        view.rgb,
+        view.depth_m,
+        view.K,
+        view.T_world_camera,
+        feature,
+        backend,
+        threshold=DEFAULT_THRESHOLDS["embedded"],
+        category_check=library_category_check(backend),
+    )
+    assert _iou(found.mask, truth) >= 0.5
