@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from functools import lru_cache
 
 DEFAULT_PREFIX = "lensdff"
 SERVICES: tuple[str, ...] = ("perception", "distill", "planner", "evaluator")
@@ -29,6 +30,11 @@ def _check(kind: str, value: str) -> str:
     return value
 
 
+@lru_cache(maxsize=1024)  # every request builds its key; checked once per distinct key
+def _verb_key(prefix: str, service: str, verb: str) -> str:
+    return f"{prefix}/{_check('service', service)}/{_check('verb', verb)}"
+
+
 @dataclass(frozen=True)
 class KeySpace:
     prefix: str = DEFAULT_PREFIX
@@ -37,7 +43,7 @@ class KeySpace:
         _check("prefix", self.prefix)
 
     def verb(self, service: str, verb: str) -> str:
-        return f"{self.prefix}/{_check('service', service)}/{_check('verb', verb)}"
+        return _verb_key(self.prefix, service, verb)
 
     def liveliness(self, service: str, instance_id: str) -> str:
         return f"{self.prefix}/{LIVELINESS_CHUNK}/{_check('service', service)}/{instance_id}"

@@ -8,6 +8,8 @@ really serves it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
+from types import MappingProxyType
 
 from lensdff.shared.keys import SERVICES
 from lensdff.shared.messages import (
@@ -180,10 +182,11 @@ SERVICE_VERBS["planner"] = (
 )
 
 
-def contracts(service: str) -> dict[str, VerbContract]:
+@cache  # every request looks its verb up; the table never changes
+def contracts(service: str) -> MappingProxyType[str, VerbContract]:
     if service not in SERVICE_VERBS:
         raise KeyError(f"unknown service {service!r}; services are {', '.join(SERVICES)}")
-    return {verb.name: verb for verb in (*COMMON_VERBS, *SERVICE_VERBS[service])}
+    return MappingProxyType({verb.name: verb for verb in (*COMMON_VERBS, *SERVICE_VERBS[service])})
 
 
 def contract(service: str, verb: str) -> VerbContract:

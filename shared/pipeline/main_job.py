@@ -202,7 +202,9 @@ def add_arguments(parser: argparse.ArgumentParser, *, main_job: bool) -> None:
     )
     parser.add_argument("--layouts", type=int, default=None, help="scene layouts (seeds)")
     parser.add_argument("--json", type=Path, default=None, help="also write the table here")
-    parser.add_argument("--no-pictures", action="store_true", help="skip the grasp pictures")
+    parser.add_argument(
+        "--no-pictures", action="store_true", help="skip the grasp and feature-field pictures"
+    )
     parser.add_argument(
         "--retry-demos",
         action="store_true",
