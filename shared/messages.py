@@ -385,7 +385,7 @@ class FieldReply(Message):
     test_field: FeatureField
     similarity: float  # s = cos(demo prompt feature, test prompt feature), Eq. 2
     tau: float
-    branch: Literal["own", "fused", "raw"]  # which language vectors were used
+    branch: Literal["own", "fused", "demo", "raw"]  # which language vectors were used
     retrieval_scores: dict[str, float]  # demo id -> cosine with the test prompt
     timings_s: dict[str, float] = Field(default_factory=dict)
 

@@ -215,7 +215,7 @@ def field_replies(draw: st.DrawFn) -> m.FieldReply:
         test_field=draw(fields()),
         similarity=draw(st.floats(-1, 1)),
         tau=draw(st.floats(-1, 1)),
-        branch=draw(st.sampled_from(["own", "fused", "raw"])),
+        branch=draw(st.sampled_from(["own", "fused", "demo", "raw"])),
         retrieval_scores=draw(st.dictionaries(names, st.floats(-1, 1), max_size=3)),
     )
 

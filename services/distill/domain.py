@@ -26,11 +26,12 @@ scalar times one language vector, so an aligned field is stored as `scalars` (N,
 Modes (paper, Table "Ablation study on different alignment strategies"):
 - `none`: "No alignment ... a direct feature fusing": raw vision features on both sides.
 - `enhance`: "+ Language Feature Enhancement ... simply projects vision features onto demo
-  prompt language features without test-time feature alignment". We read this as Eq. 1
-  with each side's *own* prompt feature (the demo cloud onto f_lan_demo, the test cloud
-  onto f_lan_test, as Eq. 1 says "onto the corresponding language feature"), i.e. LensDFF
-  with the `s >= tau` branch of Eq. 2 forced. The sentence names only the demo side; the
-  other reading (the test cloud also projected onto f_lan_demo) is not implemented.
+  prompt language features without test-time feature alignment": Eq. 1 on both sides
+  with the *demo* prompt's feature (the demo cloud and the test cloud onto f_lan_demo),
+  as the issue puts it, "Eq. 1 on the demo prompt's language feature only". The test
+  prompt then plays no part in the fields (branch "demo"). An earlier reading, each side
+  onto its own prompt's feature, is LensDFF with the `s >= tau` branch forced; it
+  measured 0.0 % held > 3 s (docs/benchmark.md).
 - `lensdff`: Eq. 1 + Eq. 2-3 on both sides ("The same strategy applies to test objects as
   well with the same threshold").
 """
@@ -52,9 +53,10 @@ logger = logging.getLogger(__name__)
 Mode = Literal["none", "enhance", "lensdff"]
 MODES: tuple[str, ...] = Mode.__args__  # type: ignore[attr-defined]
 
-# Which direction each side used: each its own prompt's feature (Eq. 2, s >= tau, and
-# mode `enhance`), both the fused (f_demo + f_test) / 2 (Eq. 2, s < tau), or raw features.
-Branch = Literal["own", "fused", "raw"]
+# Which direction each side used: each its own prompt's feature (Eq. 2, s >= tau), both
+# the fused (f_demo + f_test) / 2 (Eq. 2, s < tau), both the demo prompt's (mode
+# `enhance`), or raw features (mode `none`).
+Branch = Literal["own", "fused", "demo", "raw"]
 
 CLIP_BACKEND = "clip"
 MINILM_BACKEND = "embedded-minilm-v1"
@@ -176,9 +178,9 @@ class AlignedPair:
     """The demo and test fields after alignment, and how they were aligned.
 
     `s` is Eq. 3's cosine of the two prompts' language features (computed in every mode);
-    `branch` is "own" (each side its own prompt's feature: s >= tau, or mode `enhance`),
-    "fused" (both sides (f_demo + f_test) / 2: s < tau in mode `lensdff`) or "raw" (mode
-    `none`).
+    `branch` is "own" (each side its own prompt's feature: s >= tau in mode `lensdff`),
+    "fused" (both sides (f_demo + f_test) / 2: s < tau in mode `lensdff`), "demo" (both
+    sides the demo prompt's feature: mode `enhance`) or "raw" (mode `none`).
     """
 
     demo: FeatureField
@@ -191,7 +193,7 @@ class AlignedPair:
     @property
     def direction_cosine(self) -> float | None:
         """Cosine between the demo and test directions (c in design.md's a^2 + b^2 - 2abc
-        with unit directions): s for branch "own", 1 for "fused", None for "raw"."""
+        with unit directions): s for branch "own", 1 for "fused" and "demo", None for "raw"."""
         if self.demo.direction is None or self.test.direction is None:
             return None
         return _cosine(self.demo.direction, self.test.direction)
@@ -336,7 +338,9 @@ def align(
         return AlignedPair(
             demo=_dense_field(demo), test=_dense_field(test), s=s, tau=tau, mode=mode, branch="raw"
         )
-    if mode == "enhance" or s >= tau:
+    if mode == "enhance":
+        demo_direction, test_direction, branch = demo_language, demo_language, "demo"
+    elif s >= tau:
         demo_direction, test_direction, branch = demo_language, test_language, "own"
     else:
         fused = ((demo_language + test_language) / 2).astype(np.float32)

@@ -124,13 +124,17 @@ def test_s_just_below_tau_takes_the_fused_branch():
     assert align(DEMO, demo_language, TEST, test_language, "lensdff", 0.6001).branch == "fused"
 
 
-def test_enhance_mode_never_fuses_and_none_mode_keeps_raw_features():
+def test_enhance_mode_projects_both_sides_on_the_demo_prompt_and_none_keeps_raw_features():
     demo_language = np.array([1.0, 0.0], np.float32)
     test_language = np.array([0.0, 1.0], np.float32)
-    enhanced = align(DEMO, demo_language, TEST, test_language, "enhance", tau=0.63)
-    assert enhanced.branch == "own" and enhanced.s < enhanced.tau
-    np.testing.assert_array_equal(enhanced.test.direction, test_language)
-    np.testing.assert_allclose(enhanced.test.scalars, [sigmoid(1), sigmoid(1), 0.5], rtol=1e-6)
+    for tau in (-1.0, 0.63, 1.0):  # tau plays no part: no test-time alignment
+        enhanced = align(DEMO, demo_language, TEST, test_language, "enhance", tau=tau)
+        assert enhanced.branch == "demo" and enhanced.direction_cosine == pytest.approx(1.0)
+        np.testing.assert_array_equal(enhanced.test.direction, demo_language)
+        np.testing.assert_array_equal(enhanced.demo.direction, demo_language)
+    # The test cloud's features projected on the demo prompt, not on its own.
+    expected = [sigmoid(float(x)) for x in TEST.features @ demo_language]
+    np.testing.assert_allclose(enhanced.test.scalars, expected, rtol=1e-6)
     raw = align(DEMO, demo_language, TEST, test_language, "none", tau=0.63)
     assert raw.branch == "raw" and not raw.demo.is_rank1 and raw.direction_cosine is None
     np.testing.assert_array_equal(raw.test.dense(), TEST.features)
