@@ -374,7 +374,8 @@ class FieldRequest(Message):
     tau: float | None = Field(default=None, ge=-1, le=1)  # Eq. 2 threshold; None: configured
     # Retrieval skips demos of these objects (validation of tau on demo objects).
     exclude_objects: list[ObjectName] = Field(default_factory=list, max_length=64)
-    # Ablation: use only the points of this one demo view (single-view demo).
+    # Ablation: use only the points of the demo's k-th recorded view (single-view demo;
+    # 0: the first view that saw the object).
     demo_view: int | None = Field(default=None, ge=0, le=31)
 
 
@@ -431,7 +432,8 @@ class GraspRequest(Message):
     # planner's setting).
     fuse_views: bool = False
     collision: bool | None = None
-    demo_view: int | None = Field(default=None, ge=0, le=31)  # single-view demo ablation
+    # Single-view demo ablation: the demo's k-th recorded view only (see FieldRequest).
+    demo_view: int | None = Field(default=None, ge=0, le=31)
 
 
 class GraspReply(Message):

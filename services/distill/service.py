@@ -126,15 +126,18 @@ def tau_key(backend: str) -> str:
 
 
 def single_view(cloud: Cloud, view: int, demo_id: str) -> Cloud:
-    """The points of a fused demo cloud that came from one of its views (ablation)."""
+    """The points of a fused demo cloud that came from its `view`-th recorded view, in
+    camera order (ablation). A view where perception did not find the object was not
+    recorded, so 0 is the first view that saw it."""
     if cloud.view_index is None:
         raise BadRequestError(f"demo {demo_id!r} does not record which view each point came from")
-    keep = np.asarray(cloud.view_index) == view
-    if not keep.any():
+    recorded = sorted(set(np.asarray(cloud.view_index).tolist()))
+    if view >= len(recorded):
         raise BadRequestError(
-            f"demo {demo_id!r} has no points from view {view} "
-            f"(views {sorted(set(np.asarray(cloud.view_index).tolist()))})"
+            f"demo_view {view} is out of range: demo {demo_id!r} has {len(recorded)} recorded "
+            f"views (cameras {recorded}); demo_view counts them from 0"
         )
+    keep = np.asarray(cloud.view_index) == recorded[view]
     return Cloud(
         points_world=cloud.points_world[keep],
         normals_world=cloud.normals_world[keep],

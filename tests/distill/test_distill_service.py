@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from lensdff.distill.service import DistillService, DistillSettings, tau_key
+from lensdff.distill.domain import Cloud
+from lensdff.distill.service import DistillService, DistillSettings, single_view, tau_key
 from lensdff.shared import messages as m
 from lensdff.shared.config import RuntimeSettings
 from lensdff.shared.errors import BadRequestError, NotFoundError
@@ -95,5 +96,23 @@ def test_a_single_view_of_the_demo_can_be_used(service: DistillService) -> None:
     fused = service.field(request)
     first = service.field(request.model_copy(update={"demo_view": 0}))
     assert 0 < len(first.demo_field.points_world) < len(fused.demo_field.points_world)
-    with pytest.raises(BadRequestError, match="no points from view 5"):
+    with pytest.raises(BadRequestError, match="demo_view 5 is out of range"):
         service.field(request.model_copy(update={"demo_id": demo_id, "demo_view": 5}))
+
+
+def test_the_single_view_is_counted_among_the_recorded_views() -> None:
+    """A demo whose first camera did not see the object starts at its second camera."""
+    rng = np.random.default_rng(2)
+    view_index = np.repeat([1, 2, 3], 4)  # camera 0 recorded nothing
+    cloud = Cloud(
+        points_world=rng.normal(size=(12, 3)).astype(np.float32),
+        normals_world=np.tile(np.float32([0, 0, 1]), (12, 1)),
+        colors_rgb=np.zeros((12, 3), np.uint8),
+        features=rng.normal(size=(12, 4)).astype(np.float32),
+        view_index=view_index,
+    )
+    first = single_view(cloud, 0, "apple-pinch-1")
+    assert len(first.points_world) == 4 and set(first.view_index.tolist()) == {1}
+    assert set(single_view(cloud, 2, "apple-pinch-1").view_index.tolist()) == {3}
+    with pytest.raises(BadRequestError, match="has 3 recorded views"):
+        single_view(cloud, 3, "apple-pinch-1")
