@@ -67,17 +67,21 @@ def _pad(n: int) -> int:
     return (-n) % ALIGNMENT
 
 
+def _dump(message: Message) -> tuple[bytes, list[np.ndarray]]:
+    """The message's JSON body, with each array lifted out into the returned list."""
+    arrays: list[np.ndarray] = []
+    return message.model_dump_json(context={WIRE_ARRAYS: arrays}).encode(), arrays
+
+
 def encode_frame(message: Message) -> bytes:
     """`message` as a frame, even when it has no arrays."""
-    arrays: list[np.ndarray] = []
-    body = message.model_dump_json(context={WIRE_ARRAYS: arrays}).encode()
+    body, arrays = _dump(message)
     return _frame(type(message).__name__, body, arrays)
 
 
 def encode(message: Message) -> tuple[bytes, str]:
     """The payload and its Zenoh encoding: plain JSON when the message has no arrays."""
-    arrays: list[np.ndarray] = []
-    body = message.model_dump_json(context={WIRE_ARRAYS: arrays}).encode()
+    body, arrays = _dump(message)
     if arrays:
         return _frame(type(message).__name__, body, arrays), ENCODING_FRAME
     return body, ENCODING_JSON
@@ -91,8 +95,7 @@ def encode_for_send(message: Message) -> tuple[bytes | bytearray, str]:
     allocation the kernel must fault in page by page (most of what a 1 MB frame costs).
     The buffer is overwritten by this thread's next `encode_for_send`.
     """
-    arrays: list[np.ndarray] = []
-    body = message.model_dump_json(context={WIRE_ARRAYS: arrays}).encode()
+    body, arrays = _dump(message)
     if not arrays:
         return body, ENCODING_JSON
     prefix, header, chunks = _frame_parts(type(message).__name__, body, arrays)

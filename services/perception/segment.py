@@ -689,8 +689,10 @@ def segment(
             f"below the threshold {threshold:.3f}; try another view",
             details={"best_score": scores[best], "scores": scores, "threshold": threshold},
         )
+    eligible = None  # which candidates may be merged into the winner; None: any
     if category_check is not None:
-        agreement, looks_like = category_check.judge(prompt, pooled[best])
+        judged = [category_check.judge(prompt, p) for p in pooled]  # (agreement, looks like)
+        agreement, looks_like = judged[best]
         if agreement < category_check.min_agreement:
             raise NotFoundError(
                 f"no object in the view matches the prompt: the best candidate (score "
@@ -705,22 +707,12 @@ def segment(
                     "category_agreement": agreement,
                 },
             )
-
-    def same_category(i: int) -> bool:
-        # A neighbour joins only if it, too, looks like what the prompt names: a soup can
-        # standing against a sugar box scores well enough on its own to be merged in.
-        assert category_check is not None
-        return category_check.judge(prompt, pooled[i])[0] >= category_check.min_agreement
+        # A neighbour joins only if it too looks like what the prompt names: a soup can
+        # standing against a sugar box scores well enough to merge the box.
+        eligible = [a >= category_check.min_agreement for a, _ in judged].__getitem__
 
     with _timed(timings_s, "merge"):
-        members = _merge_parts(
-            candidates,
-            scores,
-            best,
-            threshold,
-            config,
-            eligible=same_category if category_check is not None else None,
-        )
+        members = _merge_parts(candidates, scores, best, threshold, config, eligible)
     if len(members) == 1:
         winner, dense = candidates[best], dense_crops[best]
     else:

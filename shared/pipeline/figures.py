@@ -83,8 +83,9 @@ def collect_fields(
         timeout_s=timeout_s,
     )
     assert isinstance(perceived, PerceiveReply)
+    aligned_mode = "enhance" if outcome.method == "enhance" else "lensdff"
     fields = {}
-    for mode in ("none", "enhance" if outcome.method == "enhance" else "lensdff"):
+    for mode in ("none", aligned_mode):
         reply = client.request(
             "distill",
             "field",
@@ -112,7 +113,7 @@ def collect_fields(
         K=view.K,
         T_world_camera=view.T_world_camera,
         raw=fields["none"],
-        aligned=fields["enhance" if outcome.method == "enhance" else "lensdff"],
+        aligned=fields[aligned_mode],
         demo=demo,
     )
 

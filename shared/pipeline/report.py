@@ -181,8 +181,8 @@ def grasp_pictures(
     return paths
 
 
-# The paper's simulation figures (held > 3 s) and this project's targets (issue tracker).
-PAPER_HELD3S = {"sampler": 0.025, "none": 0.0, "enhance": 0.342, "lensdff": 0.408}
+# The paper's held > 3 s as fractions (from `PAPER_ROWS`) and this project's targets.
+PAPER_HELD3S = {m: row[0] / 100 for m, _, row in PAPER_ROWS if row[0] is not None}
 TARGET_LENSDFF_HELD3S = 0.60
 TARGET_RATIO_VS_SAMPLER = 10.0
 
@@ -211,7 +211,9 @@ def findings(result: BenchmarkResult) -> list[str]:
         ordered = held["none"] < held["enhance"] < held["lensdff"]
         figures = ", ".join(f"{m} {100 * held[m]:.1f} %" for m in ladder)
         lines.append(
-            f"Alignment ablation ({figures}; paper 0 / 34.2 / 40.8 %): "
+            f"Alignment ablation ({figures}; paper "
+            + " / ".join(f"{100 * PAPER_HELD3S[m]:g}" for m in ladder)
+            + " %): "
             + ("ordered as in the paper." if ordered else "NOT strictly ordered as in the paper.")
         )
     for extra in ("lensdff_multiview", "lensdff_single_view_demo", "lensdff_collision"):

@@ -18,8 +18,13 @@ def backend():  # type: ignore[no-untyped-def]
     return load_embedded_backend()
 
 
-def _view(seed: int, target: str):  # type: ignore[no-untyped-def]
-    scene = make_scene(seed, n_objects=3)
+@pytest.fixture(scope="module")
+def category_check(backend):  # type: ignore[no-untyped-def]
+    return library_category_check(backend)
+
+
+def _view(seed: int, target: str, objects: list[str] | None = None):  # type: ignore[no-untyped-def]
+    scene = make_scene(seed, objects, n_objects=3)
     with direct_client() as client_id:
         build_world(scene, client_id)
         T_world_camera = test_views(scene, target)[0]
@@ -32,8 +37,10 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.logical_and(a, b).sum() / np.logical_or(a, b).sum())
 
 
-def test_an_object_split_at_a_depth_jump_is_merged_back(backend) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize("checked", [False, True], ids=["threshold", "category-check"])
+def test_an_object_split_at_a_depth_jump_is_merged_back(backend, category_check, checked) -> None:  # type: ignore[no-untyped-def]
     # Seed 1: the teddy bear's head hides part of its body; clustering splits it in four.
+    # Its parts all look like a teddy bear, so the category check merges them too.
     _, view, truth = _view(1, "teddy bear")
     feature = backend.encode_text(["the teddy bear"])[0]
     found = segment(
@@ -44,6 +51,7 @@ def test_an_object_split_at_a_depth_jump_is_merged_back(backend) -> None:  # typ
         feature,
         backend,
         threshold=DEFAULT_THRESHOLDS["embedded"],
+        category_check=category_check if checked else None,
     )
     assert _iou(found.mask, truth) >= 0.5
 
@@ -76,12 +84,14 @@ def test_named_objects_are_found_in_held_out_views(backend) -> None:  # type: ig
     assert total >= 6 and hits / total >= 0.75
 
 
-def test_the_category_check_refuses_absent_objects_and_keeps_present_ones(backend) -> None:  # type: ignore[no-untyped-def]
+def test_the_category_check_refuses_absent_objects_and_keeps_present_ones(
+    backend, category_check
+) -> None:  # type: ignore[no-untyped-def]
     """Prompts naming an object the scene lacks: the cosine threshold alone accepts many
     (the best cluster always resembles something); the library category check, on by
     default for the embedded backend, refuses most, and finds every present object the
     threshold alone finds."""
-    check = library_category_check(backend)
+    check = category_check
     present_hits = {"off": 0, "on": 0}
     absent_accepted = {"off": 0, "on": 0}
     absent_total = 0
@@ -120,15 +130,10 @@ def test_the_category_check_refuses_absent_objects_and_keeps_present_ones(backen
     assert absent_accepted["on"] / absent_total <= 0.3
 
 
-def test_a_neighbour_of_another_category_is_not_merged_in(backend) -> None:  # type: ignore[no-untyped-def]
+def test_a_neighbour_of_another_category_is_not_merged_in(backend, category_check) -> None:  # type: ignore[no-untyped-def]
     # The benchmark's second layout of its first scene: the soup can stands against the
     # sugar box, which scores well enough for "the soup can" to pass the merge ratio.
-    scene = make_scene(2100, ["soup can", "sugar box", "plum"], n_objects=3)
-    with direct_client() as client_id:
-        build_world(scene, client_id)
-        T_world_camera = test_views(scene, "soup can")[0]
-        view = render_observation(client_id, T_world_camera)
-        truth = render_ground_truth_mask(client_id, T_world_camera).mask("soup can")
+    _, view, truth = _view(2100, "soup can", ["soup can", "sugar box", "plum"])
     arrays = (view.rgb, view.depth_m, view.K, view.T_world_camera)
     feature = backend.encode_text(["the soup can"])[0]
     threshold = DEFAULT_THRESHOLDS["embedded"]
@@ -139,22 +144,6 @@ def test_a_neighbour_of_another_category_is_not_merged_in(backend) -> None:  # t
         feature,
         backend,
         threshold=threshold,
-        category_check=library_category_check(backend),
+        category_check=category_check,
     )
     assert _iou(checked.mask, truth) >= 0.9
-
-
-def test_parts_of_one_object_are_still_merged_with_the_check(backend) -> None:  # type: ignore[no-untyped-def]
-    _, view, truth = _view(1, "teddy bear")
-    feature = backend.encode_text(["the teddy bear"])[0]
-    found = segment(
-        view.rgb,
-        view.depth_m,
-        view.K,
-        view.T_world_camera,
-        feature,
-        backend,
-        threshold=DEFAULT_THRESHOLDS["embedded"],
-        category_check=library_category_check(backend),
-    )
-    assert _iou(found.mask, truth) >= 0.5
