@@ -23,8 +23,10 @@ are searched every `refresh_every` iterations (`lensdff.shared.grasping.features
 
 Each result's target joints are the optimised joints pushed `contact_push_rad` further
 in the primitive's closing direction (clipped to the hand's limits), as the paper's
-impedance controller presses past the contact; its pre-shape is the primitive's open
-shape (c = 0). Results are ranked by final energy.
+impedance controller presses past the contact; its pre-shape is the optimised joints
+opened `preshape_open_rad` (0.1 rad; not past the primitive's open shape, c = 0), so the
+fingers start where the optimiser put them instead of sweeping in from fully open.
+Results are ranked by final energy.
 """
 
 from __future__ import annotations
@@ -90,6 +92,9 @@ class PlannerConfig:
     collision_margin_m: float = 0.01  # hand points closer than this to scene points
     collision_scale_m: float = 0.01  # depth unit of E_coll
     contact_push_rad: float = 0.3  # target joints past the optimised ones (impedance)
+    # Pre-shape: the optimised joints opened this far against their closing direction,
+    # never past the primitive's open shape (inf: the open shape itself). docs/benchmark.md
+    preshape_open_rad: float = 0.1
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -99,6 +104,10 @@ class PlannerConfig:
             )
         if self.lr <= 0 or self.lambda_norm < 0 or self.translation_scale_m <= 0:
             raise BadRequestError("lr and translation_scale_m must be positive, lambda_norm >= 0")
+        if not self.preshape_open_rad >= 0:
+            raise BadRequestError(
+                f"preshape_open_rad must be >= 0 (inf: the open shape), got {self.preshape_open_rad}"
+            )
 
 
 @dataclass(frozen=True)
@@ -149,11 +158,31 @@ class PlannedGrasp:
         )
 
 
+def closing_direction(primitive: str) -> np.ndarray:
+    """(15,) +1 / -1 where the primitive's command closes a joint that way, 0 if held."""
+    return np.sign(primitive_mapping(primitive).mapping.sum(axis=1))
+
+
 def pushed_target(primitive: str, joints: np.ndarray, push_rad: float) -> np.ndarray:
     """joints (..., 15) -> the closing target (..., 15): each joint a command moves goes
     `push_rad` further in its closing direction, clipped to the hand's limits."""
-    closing = np.sign(primitive_mapping(primitive).mapping.sum(axis=1))
+    closing = closing_direction(primitive)
     return np.clip(joints + push_rad * closing, JOINT_LOWER_RAD, JOINT_UPPER_RAD)
+
+
+def opened_preshape(primitive: str, joints: np.ndarray, open_rad: float) -> np.ndarray:
+    """joints (..., 15) -> the pre-shape (..., 15): each joint the primitive moves goes
+    `open_rad` back against its closing direction, but not past the primitive's open
+    shape; the joints it holds are at the open shape. open_rad = inf gives the open shape."""
+    closing = closing_direction(primitive)
+    open_shape = primitive_mapping(primitive).open_joints
+    with np.errstate(invalid="ignore"):  # inf * 0 for held joints, replaced below
+        opened = joints - open_rad * closing
+    return np.where(
+        closing > 0,
+        np.maximum(opened, open_shape),
+        np.where(closing < 0, np.minimum(opened, open_shape), open_shape),
+    )
 
 
 # ---- energies ---------------------------------------------------------------------------
@@ -462,7 +491,7 @@ def _ranked(
     demo_id: str | None,
 ) -> list[PlannedGrasp]:
     primitive = problem.primitive
-    pre = primitive_mapping(primitive).open_joints
+    open_rad = problem.config.preshape_open_rad
     command = problem.command.detach().numpy().astype(np.float64)
     values = {name: tensor.numpy().astype(np.float64) for name, tensor in energies.items()}
     order = np.argsort(values["energy"], kind="stable")
@@ -470,7 +499,7 @@ def _ranked(
         PlannedGrasp(
             primitive=primitive,
             T_world_palm=_rigid(T_world_palm[i]),
-            joints_pre=pre.copy(),
+            joints_pre=opened_preshape(primitive, joints[i].astype(np.float64), open_rad),
             joints=joints[i].astype(np.float64),
             joints_target=pushed_target(
                 primitive, joints[i].astype(np.float64), problem.config.contact_push_rad

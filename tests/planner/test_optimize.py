@@ -16,6 +16,8 @@ from lensdff.planner.optimize import (
     HandPoints,
     PlannerConfig,
     _Problem,
+    closing_direction,
+    opened_preshape,
     optimize,
     pushed_target,
     sample_only,
@@ -113,13 +115,40 @@ def test_energy_decreases_and_joints_stay_within_limits(can) -> None:
         assert np.all(grasp.joints_target >= JOINT_LOWER_RAD - 1e-9)
         assert np.all(grasp.joints_target <= JOINT_UPPER_RAD + 1e-9)
         assert np.all((grasp.command >= 0.0) & (grasp.command <= 1.0))
-        np.testing.assert_allclose(grasp.joints_pre, mapping.open_joints)
+        np.testing.assert_allclose(
+            grasp.joints_pre, opened_preshape("cylindrical", grasp.joints, FAST.preshape_open_rad)
+        )
         R = grasp.T_world_palm[:3, :3]
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
         assert grasp.energy == pytest.approx(grasp.e_feat + FAST.lambda_norm * grasp.e_norm)
         assert grasp.demo_id == "can-wrap"
     energies = [grasp.energy for grasp in after]
     assert energies == sorted(energies)
+
+
+def test_preshape_opens_from_the_optimised_joints_but_not_past_the_open_shape() -> None:
+    mapping = primitive_mapping("pinch")
+    closing = closing_direction("pinch")
+    moved = closing != 0
+    joints = mapping.open_joints + 0.6 * (mapping.closed_joints - mapping.open_joints)
+    pre = opened_preshape("pinch", joints, 0.1)
+    # Joints the primitive moves start 0.1 rad short of the optimised ones, or at the open
+    # shape when that is closer; the ones it holds stay at the open shape.
+    expected = np.where(
+        closing > 0,
+        np.maximum(joints - 0.1, mapping.open_joints),
+        np.minimum(joints + 0.1, mapping.open_joints),
+    )
+    np.testing.assert_allclose(pre[moved], expected[moved])
+    np.testing.assert_allclose(pre[~moved], mapping.open_joints[~moved])
+    assert np.any(pre[moved] != mapping.open_joints[moved])
+    np.testing.assert_allclose(opened_preshape("pinch", joints, np.inf), mapping.open_joints)
+    np.testing.assert_allclose(opened_preshape("pinch", joints, 0.0)[moved], joints[moved])
+
+
+def test_a_negative_preshape_opening_is_refused() -> None:
+    with pytest.raises(BadRequestError, match="preshape_open_rad"):
+        PlannerConfig(preshape_open_rad=-0.1)
 
 
 def _radius_height(T_world_palm: np.ndarray) -> np.ndarray:
