@@ -106,7 +106,8 @@ class PlannerConfig:
             raise BadRequestError("lr and translation_scale_m must be positive, lambda_norm >= 0")
         if not self.preshape_open_rad >= 0:
             raise BadRequestError(
-                f"preshape_open_rad must be >= 0 (inf: the open shape), got {self.preshape_open_rad}"
+                "preshape_open_rad must be >= 0 (inf: the open shape),"
+                f" got {self.preshape_open_rad}"
             )
 
 

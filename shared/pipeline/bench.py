@@ -123,6 +123,11 @@ class BenchmarkResult:
         path.write_text(json.dumps(self.to_json(), indent=2))
 
 
+# Layouts 0..MAX_LAYOUT - 1 keep every test scene's seed below the perception model's
+# training seeds (`lensdff.perception.training.TRAINING_SEED_MIN`; a test checks it).
+MAX_LAYOUT = 900
+
+
 def layout_seed(scene: TestScene, layout: int) -> int:
     """Scene seed of a layout: the same objects, placed differently for each layout."""
     return scene.seed + 100 * layout

@@ -23,6 +23,7 @@ from lensdff.shared.errors import LensdffError
 from lensdff.shared.messages import DemoList, DemoListRequest, DemoSummary, Health
 from lensdff.shared.pipeline.bench import (
     ALL_METHODS,
+    MAX_LAYOUT,
     METHODS,
     BenchmarkResult,
     TargetOutcome,
@@ -192,6 +193,33 @@ def _stack_for(run_dir: Path) -> tuple[LocalStack, bool]:
     return stack, True
 
 
+def layouts_arg(text: str) -> tuple[int, ...]:
+    """`--layouts`: "3" -> (0, 1, 2); "3,5" -> (3, 5); "3-5" -> (3, 4, 5)."""
+    try:
+        if "," in text:
+            layouts = tuple(int(part) for part in text.split(","))
+        elif "-" in text.strip("-"):
+            first, last = (int(part) for part in text.split("-"))
+            layouts = tuple(range(first, last + 1))
+        else:
+            layouts = tuple(range(int(text)))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--layouts takes a count (3), a list (3,4) or a range (3-7), got {text!r}"
+        ) from None
+    if (
+        not layouts
+        or min(layouts) < 0
+        or max(layouts) >= MAX_LAYOUT
+        or len(set(layouts)) != len(layouts)
+    ):
+        raise argparse.ArgumentTypeError(
+            f"--layouts must name at least one layout in 0..{MAX_LAYOUT - 1}, none twice,"
+            f" got {text!r}"
+        )
+    return layouts
+
+
 def add_arguments(parser: argparse.ArgumentParser, *, main_job: bool) -> None:
     parser.add_argument("--out", type=Path, default=Path("lensdff-report"), help="report folder")
     parser.add_argument("--run-dir", type=Path, default=None, help="default ~/.lensdff/stack")
@@ -200,7 +228,12 @@ def add_arguments(parser: argparse.ArgumentParser, *, main_job: bool) -> None:
     parser.add_argument(
         "--methods", default=None, help=f"comma-separated subset of {', '.join(ALL_METHODS)}"
     )
-    parser.add_argument("--layouts", type=int, default=None, help="scene layouts (seeds)")
+    parser.add_argument(
+        "--layouts",
+        type=layouts_arg,
+        default=None,
+        help="scene layouts: a count N (layouts 0..N-1), a list 3,4 or a range 3-7",
+    )
     parser.add_argument("--json", type=Path, default=None, help="also write the table here")
     parser.add_argument(
         "--no-pictures", action="store_true", help="skip the grasp and feature-field pictures"
@@ -225,7 +258,7 @@ def run(args: argparse.Namespace, *, main_job: bool) -> int:
     unknown = set(methods) - set(ALL_METHODS)
     if unknown:
         raise ValueError(f"unknown methods {sorted(unknown)}; choose from {', '.join(ALL_METHODS)}")
-    layouts = tuple(range(args.layouts)) if args.layouts else (FULL_LAYOUTS if args.full else (0,))
+    layouts = args.layouts or (FULL_LAYOUTS if args.full else (0,))
     draw = "lensdff" in methods and not getattr(args, "no_pictures", False)
     stack, started_here = _stack_for(args.run_dir or default_run_dir())
     fields: list[Path] = []
