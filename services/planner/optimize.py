@@ -23,10 +23,11 @@ are searched every `refresh_every` iterations (`lensdff.shared.grasping.features
 
 Each result's target joints are the optimised joints pushed `contact_push_rad` further
 in the primitive's closing direction (clipped to the hand's limits), as the paper's
-impedance controller presses past the contact; its pre-shape is the optimised joints
-opened `preshape_open_rad` (0.1 rad; not past the primitive's open shape, c = 0), so the
-fingers start where the optimiser put them instead of sweeping in from fully open.
-Results are ranked by final energy.
+impedance controller presses past the contact. Its pre-shape is the primitive's open
+shape (c = 0), except for the primitives in `preshape_open_primitives` (tripod and hook):
+there the optimised joints opened `preshape_open_rad` (0.1 rad, not past the open shape),
+so the fingers start where the optimiser put them instead of sweeping in from fully open
+(docs/benchmark.md, "The pre-shape"). Results are ranked by final energy.
 """
 
 from __future__ import annotations
@@ -92,8 +93,10 @@ class PlannerConfig:
     collision_margin_m: float = 0.01  # hand points closer than this to scene points
     collision_scale_m: float = 0.01  # depth unit of E_coll
     contact_push_rad: float = 0.3  # target joints past the optimised ones (impedance)
-    # Pre-shape: the optimised joints opened this far against their closing direction,
-    # never past the primitive's open shape (inf: the open shape itself). docs/benchmark.md
+    # Pre-shape (docs/benchmark.md, "The pre-shape"): for these primitives the optimised
+    # joints opened `preshape_open_rad` against their closing direction, never past the
+    # primitive's open shape (inf: the open shape itself); for the others the open shape.
+    preshape_open_primitives: tuple[str, ...] = ("tripod", "hook")
     preshape_open_rad: float = 0.1
     seed: int = 0
 
@@ -109,6 +112,14 @@ class PlannerConfig:
                 "preshape_open_rad must be >= 0 (inf: the open shape),"
                 f" got {self.preshape_open_rad}"
             )
+        object.__setattr__(self, "preshape_open_primitives", tuple(self.preshape_open_primitives))
+        for primitive in self.preshape_open_primitives:
+            check_primitive(primitive)
+
+    def preshape_open_rad_of(self, primitive: str) -> float:
+        """How far a planned grasp of `primitive` opens from its optimised joints (inf:
+        it starts at the primitive's open shape)."""
+        return self.preshape_open_rad if primitive in self.preshape_open_primitives else np.inf
 
 
 @dataclass(frozen=True)
@@ -492,7 +503,7 @@ def _ranked(
     demo_id: str | None,
 ) -> list[PlannedGrasp]:
     primitive = problem.primitive
-    open_rad = problem.config.preshape_open_rad
+    open_rad = problem.config.preshape_open_rad_of(primitive)
     command = problem.command.detach().numpy().astype(np.float64)
     values = {name: tensor.numpy().astype(np.float64) for name, tensor in energies.items()}
     order = np.argsort(values["energy"], kind="stable")

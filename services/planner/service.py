@@ -54,23 +54,36 @@ TEST_VOXEL_M = 0.003
 
 
 def planner_config_from_env(env: dict[str, str] | None = None) -> PlannerConfig:
-    """`PlannerConfig` with `LENSDFF_PLANNER_<FIELD>` overrides of its scalar fields, e.g.
-    LENSDFF_PLANNER_ITERATIONS=300, LENSDFF_PLANNER_USE_COLLISION=1."""
+    """`PlannerConfig` with `LENSDFF_PLANNER_<FIELD>` overrides of its scalar and name-list
+    fields, e.g. LENSDFF_PLANNER_ITERATIONS=300, LENSDFF_PLANNER_USE_COLLISION=1,
+    LENSDFF_PLANNER_PRESHAPE_OPEN_PRIMITIVES=tripod,hook."""
     env = dict(os.environ) if env is None else env
     defaults = PlannerConfig()
     overrides: dict[str, object] = {}
     for item in fields(PlannerConfig):
-        value = env.get(f"LENSDFF_PLANNER_{item.name.upper()}")
+        variable = f"LENSDFF_PLANNER_{item.name.upper()}"
+        value = env.get(variable)
         current = getattr(defaults, item.name)
-        if value is None or not isinstance(current, (bool, int, float)) and current is not None:
+        if value is None or not isinstance(current, (bool, int, float, tuple)):
             continue
-        if isinstance(current, bool):
-            overrides[item.name] = value.strip().lower() in ("1", "true", "yes", "on")
-        elif isinstance(current, int):
-            overrides[item.name] = int(value)
-        elif isinstance(current, float):
-            overrides[item.name] = float(value)
-    return replace(defaults, **overrides)
+        try:
+            if isinstance(current, tuple):  # names, comma-separated ("" for none)
+                parts = tuple(part.strip() for part in value.split(","))
+                overrides[item.name] = tuple(part for part in parts if part)
+            elif isinstance(current, bool):
+                overrides[item.name] = value.strip().lower() in ("1", "true", "yes", "on")
+            elif isinstance(current, int):
+                overrides[item.name] = int(value)
+            elif isinstance(current, float):
+                overrides[item.name] = float(value)
+        except ValueError:
+            kind = "an integer" if isinstance(current, int) else "a number"
+            raise BadRequestError(f"{variable}: expected {kind}, got {value!r}") from None
+    try:
+        return replace(defaults, **overrides)
+    except BadRequestError as error:
+        names = ", ".join(f"LENSDFF_PLANNER_{name.upper()}" for name in overrides)
+        raise BadRequestError(f"planner settings ({names}): {error.message}") from None
 
 
 def field_of(message: FeatureField, name: str) -> Field:

@@ -22,6 +22,7 @@ from lensdff.planner.optimize import (
     pushed_target,
     sample_only,
 )
+from lensdff.planner.service import planner_config_from_env
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.grasping.features import FeatureConfig, Field
 from lensdff.shared.grasping.sampler import SampledGrasps, sample_grasps
@@ -59,7 +60,8 @@ def wrap_demo(centre: np.ndarray) -> DemoGrasp:
 
 
 def perturbed(demo: DemoGrasp, count: int, seed: int) -> SampledGrasps:
-    """`count` copies of the demo grasp moved by 2 cm and turned by 8 deg, commands 0.2."""
+    """`count` copies of the demo grasp moved by 2 cm and turned by 8 deg, commands 0.2
+    (of the demo's primitive)."""
     rng = np.random.default_rng(seed)
     T = np.tile(demo.T_world_palm, (count, 1, 1))
     shift = rng.normal(size=(count, 3))
@@ -69,11 +71,11 @@ def perturbed(demo: DemoGrasp, count: int, seed: int) -> SampledGrasps:
     axis = rng.normal(size=(count, 3))
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
     T[:, :3, :3] = Rotation.from_rotvec(np.deg2rad(8.0) * axis).as_matrix() @ T[:, :3, :3]
-    command = np.full((count, 2), 0.2)
+    command = np.full((count, primitive_mapping(demo.primitive).mapping.shape[1]), 0.2)
     return SampledGrasps(
-        primitive="cylindrical",
+        primitive=demo.primitive,
         T_world_palm=T,
-        joints=joints_from_command_np("cylindrical", command),
+        joints=joints_from_command_np(demo.primitive, command),
         command=command,
         surface_point=T[:, :3, 3],
         approach_world=T[:, :3, 0],
@@ -115,9 +117,8 @@ def test_energy_decreases_and_joints_stay_within_limits(can) -> None:
         assert np.all(grasp.joints_target >= JOINT_LOWER_RAD - 1e-9)
         assert np.all(grasp.joints_target <= JOINT_UPPER_RAD + 1e-9)
         assert np.all((grasp.command >= 0.0) & (grasp.command <= 1.0))
-        np.testing.assert_allclose(
-            grasp.joints_pre, opened_preshape("cylindrical", grasp.joints, FAST.preshape_open_rad)
-        )
+        # A cylindrical grasp starts from the primitive's open shape (docs/benchmark.md).
+        np.testing.assert_allclose(grasp.joints_pre, mapping.open_joints)
         R = grasp.T_world_palm[:3, :3]
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
         assert grasp.energy == pytest.approx(grasp.e_feat + FAST.lambda_norm * grasp.e_norm)
@@ -146,9 +147,27 @@ def test_preshape_opens_from_the_optimised_joints_but_not_past_the_open_shape() 
     np.testing.assert_allclose(opened_preshape("pinch", joints, 0.0)[moved], joints[moved])
 
 
-def test_a_negative_preshape_opening_is_refused() -> None:
+def test_a_negative_preshape_opening_or_an_unknown_primitive_is_refused() -> None:
     with pytest.raises(BadRequestError, match="preshape_open_rad"):
         PlannerConfig(preshape_open_rad=-0.1)
+    with pytest.raises(BadRequestError, match="'grip'"):
+        PlannerConfig(preshape_open_primitives=("tripod", "grip"))
+
+
+def test_tripod_grasps_start_from_their_optimised_joints_opened(can) -> None:
+    field, demo = can
+    tripod = DemoGrasp(
+        T_world_palm=demo.T_world_palm,
+        joints=primitive_mapping("tripod").closed_joints,
+        primitive="tripod",
+    )
+    config = dataclasses.replace(FAST, iterations=20)
+    assert "tripod" in config.preshape_open_primitives
+    for grasp in optimize(field, tripod, field, "tripod", config, initial=perturbed(tripod, 2, 3)):
+        np.testing.assert_allclose(
+            grasp.joints_pre, opened_preshape("tripod", grasp.joints, config.preshape_open_rad)
+        )
+    assert config.preshape_open_rad_of("cylindrical") == np.inf
 
 
 def _radius_height(T_world_palm: np.ndarray) -> np.ndarray:
@@ -307,3 +326,22 @@ def test_optimised_grasps_hold_a_simulated_can() -> None:
     held_s = [result.held_s for result in held]
     print("held_s by rank:", [round(value, 2) for value in held_s])
     assert max(held_s) >= TrialProtocol().hold_duration_s
+
+
+def test_planner_settings_come_from_the_environment_with_errors_naming_the_variable() -> None:
+    config = planner_config_from_env(
+        {
+            "LENSDFF_PLANNER_ITERATIONS": "50",
+            "LENSDFF_PLANNER_PRESHAPE_OPEN_PRIMITIVES": " pinch, tripod ,",
+            "LENSDFF_PLANNER_PRESHAPE_OPEN_RAD": "inf",
+        }
+    )
+    assert config.iterations == 50
+    assert config.preshape_open_primitives == ("pinch", "tripod")
+    assert config.preshape_open_rad_of("pinch") == np.inf
+    none = planner_config_from_env({"LENSDFF_PLANNER_PRESHAPE_OPEN_PRIMITIVES": ""})
+    assert none.preshape_open_primitives == ()
+    with pytest.raises(BadRequestError, match="LENSDFF_PLANNER_ITERATIONS: expected an integer"):
+        planner_config_from_env({"LENSDFF_PLANNER_ITERATIONS": "many"})
+    with pytest.raises(BadRequestError, match="LENSDFF_PLANNER_PRESHAPE_OPEN_PRIMITIVES.*'fist'"):
+        planner_config_from_env({"LENSDFF_PLANNER_PRESHAPE_OPEN_PRIMITIVES": "tripod,fist"})
