@@ -167,7 +167,7 @@ class FeatureField(Part):
 
 
 class Grasp(Part):
-    """A hand grasp: palm pose, open pre-shape and the closing target."""
+    """A hand grasp: palm pose, the pre-shape the hand starts in and the closing target."""
 
     primitive: Primitive
     T_world_palm: Pose

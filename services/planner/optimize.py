@@ -503,7 +503,9 @@ def _ranked(
     demo_id: str | None,
 ) -> list[PlannedGrasp]:
     primitive = problem.primitive
-    open_rad = problem.config.preshape_open_rad_of(primitive)
+    joints = joints.astype(np.float64)  # (n, 15)
+    pre = opened_preshape(primitive, joints, problem.config.preshape_open_rad_of(primitive))
+    target = pushed_target(primitive, joints, problem.config.contact_push_rad)
     command = problem.command.detach().numpy().astype(np.float64)
     values = {name: tensor.numpy().astype(np.float64) for name, tensor in energies.items()}
     order = np.argsort(values["energy"], kind="stable")
@@ -511,11 +513,9 @@ def _ranked(
         PlannedGrasp(
             primitive=primitive,
             T_world_palm=_rigid(T_world_palm[i]),
-            joints_pre=opened_preshape(primitive, joints[i].astype(np.float64), open_rad),
-            joints=joints[i].astype(np.float64),
-            joints_target=pushed_target(
-                primitive, joints[i].astype(np.float64), problem.config.contact_push_rad
-            ),
+            joints_pre=pre[i],
+            joints=joints[i],
+            joints_target=target[i],
             command=command[i],
             energy=float(values["energy"][i]),
             e_feat=float(values["e_feat"][i]),
