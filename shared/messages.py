@@ -297,6 +297,11 @@ Mode = Literal["none", "enhance", "lensdff"]
 MODES: tuple[str, ...] = Mode.__args__  # type: ignore[attr-defined]
 
 
+# The voxel edge the pipeline downsamples object clouds to, demo views and test views alike:
+# a full-resolution view of an object is ~20k points x D features; at 3 mm a few thousand.
+CLOUD_VOXEL_M = 0.003
+
+
 class PerceiveRequest(Message):
     """One RGB-D view and a prompt: find the prompted object, lift it to 3D with features."""
 

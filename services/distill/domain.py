@@ -46,6 +46,7 @@ from typing import Literal
 
 import numpy as np
 from lensdff.shared.errors import BadRequestError, NotFoundError
+from lensdff.shared.messages import CLOUD_VOXEL_M
 from scipy.spatial import cKDTree
 
 logger = logging.getLogger(__name__)
@@ -85,7 +86,7 @@ class DistillConfig:
     # Eq. 2 threshold per vision-language backend name (`VisionLanguageBackend.name`).
     tau_by_backend: Mapping[str, float] = field(default_factory=lambda: _TAU_BY_BACKEND)
     # Voxel edge for downsampling the fused demo cloud; None keeps every point.
-    voxel_m: float | None = 0.003
+    voxel_m: float | None = CLOUD_VOXEL_M
     # Cross-view pruning: a point needs at least `prune_min_neighbours` points of *other*
     # views within `prune_radius_m`, or it is dropped (depth-edge and mask-bleed outliers
     # are seen by one view only). Only applies with two or more non-empty views.

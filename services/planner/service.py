@@ -30,6 +30,7 @@ from lensdff.shared.errors import (
 )
 from lensdff.shared.grasping.features import Field
 from lensdff.shared.messages import (
+    CLOUD_VOXEL_M,
     FeatureField,
     FieldReply,
     FieldRequest,
@@ -48,9 +49,6 @@ log = logging.getLogger(__name__)
 
 # How long `grasp` waits for each call to perception and distill.
 CALL_TIMEOUT_S = 30.0
-# The test cloud is voxel-downsampled to this edge before alignment and optimisation (the
-# demo clouds are stored at distill's default, 3 mm, too): a view's object has ~20k points.
-TEST_VOXEL_M = 0.003
 
 
 def planner_config_from_env(env: dict[str, str] | None = None) -> PlannerConfig:
@@ -212,7 +210,7 @@ class PlannerService(Service):
                 test_views=clouds,
                 test_language_feature=perceived.language_feature,
                 mode=request.mode,
-                voxel_m=TEST_VOXEL_M,
+                voxel_m=CLOUD_VOXEL_M,
                 tau=request.tau,
                 exclude_objects=request.exclude_objects,
                 demo_view=request.demo_view,
@@ -256,7 +254,7 @@ class PlannerService(Service):
                 PerceiveRequest(
                     observation=request.observations[index],
                     prompt=request.prompt,
-                    voxel_m=TEST_VOXEL_M,
+                    voxel_m=CLOUD_VOXEL_M,
                 ),
             )
         except NotFoundError as error:

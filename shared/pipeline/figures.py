@@ -25,6 +25,7 @@ import numpy as np
 from lensdff.shared.client import Client
 from lensdff.shared.errors import LensdffError
 from lensdff.shared.messages import (
+    CLOUD_VOXEL_M,
     DemoGetReply,
     DemoGetRequest,
     FieldReply,
@@ -64,8 +65,6 @@ def collect_fields(
     client: Client, scene: Scene, outcome: TargetOutcome, timeout_s: float = 120.0
 ) -> TargetFields:
     """Repeat the planner's perception and distill calls for one evaluated target."""
-    from lensdff.planner.service import TEST_VOXEL_M
-
     if outcome.view_index is None or outcome.demo_id is None:
         raise ValueError(f"{outcome.target}: no view or demo recorded (error: {outcome.error})")
     views = client.request(
@@ -79,7 +78,7 @@ def collect_fields(
     perceived = client.request(
         "perception",
         "observe",
-        PerceiveRequest(observation=view, prompt=outcome.prompt, voxel_m=TEST_VOXEL_M),
+        PerceiveRequest(observation=view, prompt=outcome.prompt, voxel_m=CLOUD_VOXEL_M),
         timeout_s=timeout_s,
     )
     assert isinstance(perceived, PerceiveReply)
@@ -96,7 +95,7 @@ def collect_fields(
                 test_language_feature=perceived.language_feature,
                 mode=mode,  # type: ignore[arg-type]
                 demo_id=outcome.demo_id,
-                voxel_m=TEST_VOXEL_M,
+                voxel_m=CLOUD_VOXEL_M,
             ),
             timeout_s=timeout_s,
         )

@@ -18,6 +18,7 @@ import numpy as np
 from lensdff.shared.client import Client
 from lensdff.shared.errors import NotFoundError
 from lensdff.shared.messages import (
+    CLOUD_VOXEL_M,
     DemoAddReply,
     DemoAddRequest,
     DemoSummary,
@@ -49,7 +50,7 @@ class RecordSettings:
     max_rounds: int = 6  # give up after this many rounds without a holding grasp
     # Each view's cloud is downsampled in perception to this voxel edge: a full-resolution
     # view has ~20k points x 384 features, 4 views would be a ~75 MB demo.
-    view_voxel_m: float = 0.003
+    view_voxel_m: float = CLOUD_VOXEL_M
     timeout_s: float = 120.0
     # Robust choice among the holding grasps of a round: each is re-run this many times,
     # its palm moved up to `robust_shift_m` and tilted up to `robust_tilt_rad` (uniform,
