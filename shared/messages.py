@@ -431,6 +431,7 @@ class GraspRequest(Message):
     table_z_m: float | None = None
     sampler_only: bool = False  # skip optimisation: the sampler baseline
     tau: float | None = Field(default=None, ge=-1, le=1)  # Eq. 2 threshold; None: configured
+    demo_id: DemoId | None = None  # skip retrieval and use this demo (of this primitive)
     exclude_objects: list[ObjectName] = Field(default_factory=list, max_length=64)
     # Ablations: perceive every view and fuse them (multi-view test) instead of the first
     # view that shows the object; the table/scene collision penalty on or off (None: the

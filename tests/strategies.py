@@ -308,6 +308,7 @@ MESSAGES: dict[type[m.Message], st.SearchStrategy[Any]] = {
         seed=st.integers(0, 1000),
         table_z_m=st.none() | st.floats(-1, 1),
         sampler_only=st.booleans(),
+        demo_id=st.none() | names,
     ),
     m.GraspReply: st.builds(
         m.GraspReply,

@@ -212,6 +212,7 @@ class PlannerService(Service):
                 mode=request.mode,
                 voxel_m=CLOUD_VOXEL_M,
                 tau=request.tau,
+                demo_id=request.demo_id,
                 exclude_objects=request.exclude_objects,
                 demo_view=request.demo_view,
             ),

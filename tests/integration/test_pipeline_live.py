@@ -112,6 +112,34 @@ def test_record_demo_then_grasp_a_novel_object(client: Client) -> None:
     )
     assert isinstance(evaluated, m.EvaluateReply) and len(evaluated.results) == 4
 
+    # A named demo skips retrieval; an unknown one is a typed not_found.
+    named = client.request(
+        "planner",
+        "grasp",
+        m.GraspRequest(
+            prompt="the soup can",
+            primitive="cylindrical",
+            observations=_views(client, scene, "soup can")[:1],
+            num_grasps=1,
+            demo_id=summary.demo_id,
+            table_z_m=scene.table_height_m,
+        ),
+        timeout_s=120,
+    )
+    assert isinstance(named, m.GraspReply) and named.demo_id == summary.demo_id
+    with pytest.raises(NotFoundError, match="no-such-demo"):
+        client.request(
+            "planner",
+            "grasp",
+            m.GraspRequest(
+                prompt="the soup can",
+                primitive="cylindrical",
+                observations=_views(client, scene, "soup can")[:1],
+                demo_id="no-such-demo",
+            ),
+            timeout_s=120,
+        )
+
 
 def test_grasp_without_a_demo_of_the_primitive_is_not_found(client: Client) -> None:
     scene = scene_of(client, 2000, TEST_OBJECTS)
