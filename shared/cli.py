@@ -94,7 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
     from lensdff.shared.pipeline import tune
 
     tune_parser = commands.add_parser(
-        "tune", parents=[runtime], help="tune tau by grasp success on the demo objects"
+        "tune",
+        parents=[runtime],
+        help="tune tau, or measure each demo for retrieval, by grasp success on the demo objects",
     )
     tune.add_arguments(tune_parser)
     commands.add_parser("train-vision", help="train the embedded vision model (see --help)")

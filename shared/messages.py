@@ -229,6 +229,10 @@ class DemoSummary(Part):
     feature_dim: int
     num_points: int | None = None
     created_s: float
+    # `lensdff tune demos`: of `validation_grasps` grasps planned with this demo on the
+    # validation objects, `validation_held` held > 3 s; None until validated.
+    validation_held: int | None = None
+    validation_grasps: int | None = None
 
 
 # ---- requests and replies ---------------------------------------------------------------
@@ -295,6 +299,10 @@ ObjectName = Annotated[str, Field(min_length=1, max_length=128)]
 DemoId = Annotated[str, Field(min_length=1, max_length=128)]
 Mode = Literal["none", "enhance", "lensdff"]
 MODES: tuple[str, ...] = Mode.__args__  # type: ignore[attr-defined]
+# How distill picks a demo: "language", the paper's (grasp feature vs the test prompt);
+# "validated", by the demos' validation success first, then the paper's rule.
+RetrievalRule = Literal["validated", "language"]
+RETRIEVAL_RULES: tuple[str, ...] = RetrievalRule.__args__  # type: ignore[attr-defined]
 
 
 # The voxel edge the pipeline downsamples object clouds to, demo views and test views alike:
@@ -366,6 +374,19 @@ class DemoDeleteReply(Message):
     demo_id: str
 
 
+class DemoValidationRequest(Message):
+    """Of `grasps` simulated grasps planned with the demo on validation objects, `held`
+    held > 3 s (`lensdff tune demos`); replaces the demo's earlier tally."""
+
+    demo_id: DemoId
+    held: int = Field(ge=0, le=1_000_000)
+    grasps: int = Field(ge=1, le=1_000_000)
+
+
+class DemoValidationReply(Message):
+    demo: DemoSummary
+
+
 class FieldRequest(Message):
     """Retrieve a demo for a test object and align both fields to the test prompt."""
 
@@ -375,6 +396,8 @@ class FieldRequest(Message):
     test_language_feature: FeatureVector  # the test prompt's text feature, (D,)
     mode: Mode = "lensdff"
     demo_id: DemoId | None = None  # skip retrieval and use this demo
+    # Retrieval rule (services/distill/domain.py `retrieve`); None: distill's configured one.
+    retrieval: RetrievalRule | None = None
     voxel_m: float | None = Field(default=None, gt=0, le=0.1)
     tau: float | None = Field(default=None, ge=-1, le=1)  # Eq. 2 threshold; None: configured
     # Retrieval skips demos of these objects (validation of tau on demo objects).
@@ -393,6 +416,8 @@ class FieldReply(Message):
     tau: float
     branch: Literal["own", "fused", "demo", "raw"]  # which language vectors were used
     retrieval_scores: dict[str, float]  # demo id -> cosine with the test prompt
+    # "validated" retrieval: demo id -> the estimated validation success it ranked by.
+    retrieval_validated: dict[str, float] = Field(default_factory=dict)
     timings_s: dict[str, float] = Field(default_factory=dict)
 
 
@@ -432,6 +457,7 @@ class GraspRequest(Message):
     sampler_only: bool = False  # skip optimisation: the sampler baseline
     tau: float | None = Field(default=None, ge=-1, le=1)  # Eq. 2 threshold; None: configured
     demo_id: DemoId | None = None  # skip retrieval and use this demo (of this primitive)
+    retrieval: RetrievalRule | None = None  # as FieldRequest
     exclude_objects: list[ObjectName] = Field(default_factory=list, max_length=64)
     # Ablations: perceive every view and fuse them (multi-view test) instead of the first
     # view that shows the object; the table/scene collision penalty on or off (None: the

@@ -21,6 +21,8 @@ from lensdff.shared.messages import (
     DemoGetRequest,
     DemoList,
     DemoListRequest,
+    DemoValidationReply,
+    DemoValidationRequest,
     EvaluateReply,
     EvaluateRequest,
     FieldReply,
@@ -147,6 +149,13 @@ SERVICE_VERBS["distill"] = (
         DemoDeleteRequest,
         DemoDeleteReply,
         "remove a stored demo (plain JSON)",
+        max_payload_bytes=64 * KiB,
+    ),
+    VerbContract(
+        "demos/validation",
+        DemoValidationRequest,
+        DemoValidationReply,
+        "set a demo's validation tally: held of grasps (plain JSON; `lensdff tune demos`)",
         max_payload_bytes=64 * KiB,
     ),
     VerbContract(

@@ -141,6 +141,8 @@ demo_summaries = st.builds(
     feature_dim=st.integers(1, 1024),
     num_points=st.integers(1, 10**6),
     created_s=st.floats(0, 2e9),
+    validation_held=st.none() | st.integers(0, 10),
+    validation_grasps=st.none() | st.integers(10, 100),
 )
 
 
@@ -203,6 +205,7 @@ def field_requests(draw: st.DrawFn) -> m.FieldRequest:
         test_language_feature=draw(float_array("float32", (d,))),
         mode=draw(st.sampled_from(m.MODES)),
         demo_id=draw(st.none() | names),
+        retrieval=draw(st.none() | st.sampled_from(m.RETRIEVAL_RULES)),
     )
 
 
@@ -217,6 +220,7 @@ def field_replies(draw: st.DrawFn) -> m.FieldReply:
         tau=draw(st.floats(-1, 1)),
         branch=draw(st.sampled_from(["own", "fused", "demo", "raw"])),
         retrieval_scores=draw(st.dictionaries(names, st.floats(-1, 1), max_size=3)),
+        retrieval_validated=draw(st.dictionaries(names, st.floats(0, 1), max_size=3)),
     )
 
 
@@ -280,6 +284,13 @@ MESSAGES: dict[type[m.Message], st.SearchStrategy[Any]] = {
     m.DemoGetReply: demo_get_replies(),
     m.DemoDeleteRequest: st.builds(m.DemoDeleteRequest, demo_id=names),
     m.DemoDeleteReply: st.builds(m.DemoDeleteReply, demo_id=names),
+    m.DemoValidationRequest: st.builds(
+        m.DemoValidationRequest,
+        demo_id=names,
+        held=st.integers(0, 50),
+        grasps=st.integers(50, 100),
+    ),
+    m.DemoValidationReply: st.builds(m.DemoValidationReply, demo=demo_summaries),
     m.FieldRequest: field_requests(),
     m.FieldReply: field_replies(),
     m.OptimizeRequest: st.builds(
@@ -309,6 +320,7 @@ MESSAGES: dict[type[m.Message], st.SearchStrategy[Any]] = {
         table_z_m=st.none() | st.floats(-1, 1),
         sampler_only=st.booleans(),
         demo_id=st.none() | names,
+        retrieval=st.none() | st.sampled_from(m.RETRIEVAL_RULES),
     ),
     m.GraspReply: st.builds(
         m.GraspReply,

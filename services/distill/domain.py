@@ -39,6 +39,7 @@ Modes (paper, Table "Ablation study on different alignment strategies"):
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -46,7 +47,7 @@ from typing import Literal
 
 import numpy as np
 from lensdff.shared.errors import BadRequestError, NotFoundError
-from lensdff.shared.messages import CLOUD_VOXEL_M
+from lensdff.shared.messages import CLOUD_VOXEL_M, RetrievalRule
 from scipy.spatial import cKDTree
 
 logger = logging.getLogger(__name__)
@@ -94,6 +95,11 @@ class DistillConfig:
     prune_radius_m: float = 0.005
     prune_min_neighbours: int = 1
     mode: Mode = "lensdff"
+    # Demo retrieval (`retrieve`): "validated" ranks by the demos' validation tallies where
+    # `lensdff tune demos` made them (the paper's rule otherwise), "language" is the
+    # paper's rule always. Each tally is shrunk towards the pooled rate by this many grasps.
+    retrieval: RetrievalRule = "validated"
+    validation_prior_grasps: float = 10.0
 
     def tau_for(self, backend: str) -> float:
         """Eq. 2 threshold for `backend`; BadRequestError if none is configured."""
@@ -204,6 +210,7 @@ class AlignedPair:
 class RetrievalScore:
     demo_id: str
     score: float  # cosine(grasp feature, test prompt language feature), in [-1, 1]
+    validated: float | None = None  # estimated validation success ("validated" rule)
 
 
 @dataclass(frozen=True)
@@ -557,18 +564,48 @@ def _unit_rows(values: np.ndarray) -> np.ndarray:
 
 
 # ---- retrieval --------------------------------------------------------------------------
-def retrieve(candidates: Sequence[tuple[str, np.ndarray]], test_language: np.ndarray) -> Retrieval:
-    """Pick the demo whose grasp feature is most cosine-similar to the test prompt.
+def retrieve(
+    candidates: Sequence[tuple[str, np.ndarray]],
+    test_language: np.ndarray,
+    validation: Mapping[str, tuple[int, int]] | None = None,
+    prior_grasps: float = 10.0,
+) -> Retrieval:
+    """Pick a demo for the test prompt among one primitive's demos.
 
     candidates: (demo_id, grasp_feature (D,)) for the demos of the requested primitive;
-    test_language: (D,). Ties keep the candidates' order. NotFoundError when empty.
+    test_language: (D,). Without `validation` (or when no candidate has a tally in it) this
+    is the paper's rule: the demo whose grasp feature is most cosine-similar to the test
+    prompt. validation: demo_id -> (held, grasps) from grasps planned with that demo on
+    validation objects (`lensdff tune demos`); then candidates rank by their estimated
+    success first, the cosine second. The estimate shrinks each tally towards the
+    candidates' pooled rate by `prior_grasps` grasps, (held + prior * pooled) / (grasps +
+    prior), so a demo with few or no validation grasps sits near the average rather than
+    at an extreme. Ties keep the candidates' order. NotFoundError when empty.
     """
     if len(candidates) == 0:
         raise NotFoundError("no demo of this primitive to retrieve; add one first")
     test_language = _language(test_language, "test language feature")
+    if not (math.isfinite(prior_grasps) and prior_grasps > 0):
+        raise BadRequestError(f"prior_grasps must be positive, got {prior_grasps}")
+    tallies = {
+        demo_id: validation[demo_id]
+        for demo_id, _ in candidates
+        if validation is not None and demo_id in validation
+    }
+    pooled = None
+    if tallies:
+        pooled = sum(h for h, _ in tallies.values()) / sum(n for _, n in tallies.values())
     scores = []
     for demo_id, grasp_feature in candidates:
         vector = _language(grasp_feature, f"grasp feature of demo {demo_id!r}", test_language.size)
-        scores.append(RetrievalScore(demo_id=demo_id, score=_cosine(vector, test_language)))
-    ranking = tuple(sorted(scores, key=lambda item: -item.score))
+        validated = None
+        if pooled is not None:
+            held, grasps = tallies.get(demo_id, (0, 0))
+            validated = (held + prior_grasps * pooled) / (grasps + prior_grasps)
+        scores.append(
+            RetrievalScore(
+                demo_id=demo_id, score=_cosine(vector, test_language), validated=validated
+            )
+        )
+    ranking = tuple(sorted(scores, key=lambda item: (-(item.validated or 0.0), -item.score)))
     return Retrieval(best=ranking[0].demo_id, ranking=ranking)

@@ -5,6 +5,8 @@ Verbs (contracts in `lensdff.shared.verbs`):
   cloud with raw features, stored atomically (with the demo grasp's mean raw feature for
   retrieval); refused when the views come from another vision-language backend.
 - `demos/list`, `demos/get`, `demos/delete`.
+- `demos/validation`: a demo's validation tally (held of grasps), which "validated"
+  retrieval ranks by (`lensdff tune demos` measures and sends it).
 - `field`: test cloud(s) + the test prompt's feature + primitive + mode -> the retrieved
   demo and both fields aligned at query time (Eq. 1-3), in rank-one form.
 
@@ -15,6 +17,8 @@ Settings (flag, environment, default):
   demos of its own backend (features of different backends, or of the same network
   retrained, live in different spaces: the embedded backend's name carries its weights'
   digest).
+- `LENSDFF_DISTILL_RETRIEVAL`, "validated": how `field` picks a demo when the request
+  names none (`DistillConfig.retrieval`); "language" is the paper's rule.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import os
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +49,7 @@ from lensdff.shared.errors import BadRequestError, NotFoundError
 from lensdff.shared.grasping.features import Field, mean_grasp_feature
 from lensdff.shared.hand.grasp import grasp_from_pose_np, pose_from_grasp_np
 from lensdff.shared.messages import (
+    RETRIEVAL_RULES,
     DemoAddReply,
     DemoAddRequest,
     DemoDeleteReply,
@@ -53,6 +58,8 @@ from lensdff.shared.messages import (
     DemoGetRequest,
     DemoList,
     DemoListRequest,
+    DemoValidationReply,
+    DemoValidationRequest,
     FeatureField,
     FieldReply,
     FieldRequest,
@@ -68,6 +75,7 @@ log = logging.getLogger(__name__)
 class DistillSettings:
     data_dir: Path
     backend: str | None = None  # None: store demos of any backend
+    retrieval: str | None = None  # None: DistillConfig's
 
     @classmethod
     def from_env(
@@ -78,7 +86,12 @@ class DistillSettings:
         if not data_dir:
             data_dir = str(lensdff_home(env) / "data")
         backend = getattr(args, "backend", None) or env.get("LENSDFF_DISTILL_BACKEND")
-        return cls(Path(data_dir).expanduser(), backend or None)
+        retrieval = env.get("LENSDFF_DISTILL_RETRIEVAL") or None
+        if retrieval is not None and retrieval not in RETRIEVAL_RULES:
+            raise BadRequestError(
+                f"LENSDFF_DISTILL_RETRIEVAL={retrieval!r}: expected one of {RETRIEVAL_RULES}"
+            )
+        return cls(Path(data_dir).expanduser(), backend or None, retrieval)
 
 
 def add_distill_arguments(parser: argparse.ArgumentParser) -> None:
@@ -190,6 +203,8 @@ class DistillService(Service):
         super().__init__(settings)
         self.distill = distill or DistillSettings.from_env()
         self.config = config or DistillConfig()
+        if self.distill.retrieval is not None:
+            self.config = replace(self.config, retrieval=self.distill.retrieval)  # type: ignore[arg-type]
         self.store = DemoStore(self.distill.data_dir, backend=self.distill.backend)
         self._tau_file = self.distill.data_dir / TAU_FILE
         self._tau_cache: tuple[float, dict[str, float]] | None = None
@@ -199,6 +214,7 @@ class DistillService(Service):
             ("demos/list", self.list),
             ("demos/get", self.get),
             ("demos/delete", self.delete),
+            ("demos/validation", self.set_validation),
             ("field", self.field),
         ):
             self.serve(verb, handler)
@@ -305,6 +321,10 @@ class DistillService(Service):
         self.store.delete(request.demo_id)
         return DemoDeleteReply(demo_id=request.demo_id)
 
+    def set_validation(self, request: DemoValidationRequest) -> DemoValidationReply:
+        summary = self.store.set_validation(request.demo_id, request.held, request.grasps)
+        return DemoValidationReply(demo=summary)
+
     def field(self, request: FieldRequest) -> FieldReply:
         timings: dict[str, float] = {}
         started = time.perf_counter()
@@ -318,6 +338,7 @@ class DistillService(Service):
         timings["fuse"] = time.perf_counter() - started
         t0 = time.perf_counter()
         scores: dict[str, float] = {}
+        validated: dict[str, float] = {}
         if request.demo_id is not None:
             demo_id = request.demo_id
         else:
@@ -341,9 +362,16 @@ class DistillService(Service):
                     details={"primitive": request.primitive, "backend": request.backend},
                 )
             candidates = [c for c in self.store.candidates(request.primitive) if c[0] in usable]
-            ranking = retrieve(candidates, request.test_language_feature)
+            rule = request.retrieval or self.config.retrieval
+            ranking = retrieve(
+                candidates,
+                request.test_language_feature,
+                self.store.validation() if rule == "validated" else None,
+                self.config.validation_prior_grasps,
+            )
             demo_id = ranking.best
             scores = {r.demo_id: r.score for r in ranking.ranking}
+            validated = {r.demo_id: r.validated for r in ranking.ranking if r.validated is not None}
         record = self.store.get(demo_id)
         if record.backend != request.backend:
             raise BadRequestError(
@@ -380,6 +408,7 @@ class DistillService(Service):
             tau=float(pair.tau),
             branch=pair.branch,  # type: ignore[arg-type]
             retrieval_scores=scores,
+            retrieval_validated=validated,
             timings_s=timings,
         )
 

@@ -7,6 +7,10 @@ Layout (`<data_dir>/demos.sqlite3`, schema version `SCHEMA_VERSION`):
   feature_dim, num_points, created_s (Unix time), schema_version.
 - `arrays`: one row per (demo_id, name): dtype (NumPy name), shape (JSON list of ints) and
   the raw little-endian bytes. Never pickles. `ARRAY_SPECS` lists every array.
+- `validation`: at most one row per demo: how many of `grasps` simulated grasps planned
+  with it on the validation objects held (`lensdff tune demos`), and when that was set.
+  Deleted with its demo; not exported (it measures this robot's planner and evaluator).
+  Stores made before the table existed get it, empty, when opened for writing.
 
 Atomicity: `add` writes the index row and every array in one transaction (BEGIN
 IMMEDIATE ... COMMIT), so a crash or SIGKILL during `add` leaves the store as it was; with
@@ -302,7 +306,15 @@ CREATE TABLE IF NOT EXISTS arrays (
     data BLOB NOT NULL,
     PRIMARY KEY (demo_id, name)
 );
+CREATE TABLE IF NOT EXISTS validation (
+    demo_id TEXT PRIMARY KEY REFERENCES demos (demo_id) ON DELETE CASCADE,
+    held INTEGER NOT NULL,
+    grasps INTEGER NOT NULL,
+    updated_s REAL NOT NULL
+);
 """
+# A demo's validation tally (`lensdff tune demos`) is at most this many grasps.
+MAX_VALIDATION_GRASPS = 1_000_000
 _INDEX_COLUMNS = (
     "demo_id",
     "object_name",
@@ -536,6 +548,54 @@ class DemoStore:
             raise NotFoundError(f"no demo {demo_id!r} in the store")
         logger.info("deleted demo %s", demo_id)
 
+    def set_validation(self, demo_id: str, held: int, grasps: int) -> DemoSummary:
+        """Record that `held` of `grasps` validation grasps with this demo held (replacing
+        any earlier tally); the demo's summary with it. NotFoundError for an unknown id."""
+        validate_demo_id(demo_id)
+        for name, value in (("held", held), ("grasps", grasps)):
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise BadRequestError(f"validation {name} must be an integer, got {value!r}")
+        if not 1 <= grasps <= MAX_VALIDATION_GRASPS or not 0 <= held <= grasps:
+            raise BadRequestError(
+                f"validation of {demo_id!r}: need 0 <= held <= grasps and 1 <= grasps <= "
+                f"{MAX_VALIDATION_GRASPS}, got held={held} grasps={grasps}"
+            )
+        self._writable()
+        with self._lock:
+            try:
+                self._conn.execute("BEGIN IMMEDIATE")
+                try:
+                    if not self._exists(demo_id):
+                        raise NotFoundError(f"no demo {demo_id!r} in the store")
+                    self._conn.execute(
+                        "INSERT OR REPLACE INTO validation (demo_id, held, grasps, updated_s) "
+                        "VALUES (?, ?, ?, ?)",
+                        (demo_id, held, grasps, time.time()),
+                    )
+                    self._conn.execute("COMMIT")
+                except BaseException:
+                    self._conn.execute("ROLLBACK")
+                    raise
+            except sqlite3.OperationalError as error:
+                raise UnavailableError(f"cannot write demo store {self.path}: {error}") from None
+        logger.info("validation of demo %s: %d of %d held", demo_id, held, grasps)
+        (summary,) = [d for d in self.list() if d.demo_id == demo_id]
+        return summary
+
+    def validation(self) -> dict[str, tuple[int, int]]:
+        """demo_id -> (held, grasps) of every validated demo."""
+        with self._lock:
+            if not self._has_validation_table(self._conn):
+                return {}
+            rows = self._conn.execute("SELECT demo_id, held, grasps FROM validation").fetchall()
+        return {demo_id: (held, grasps) for demo_id, held, grasps in rows}
+
+    @staticmethod
+    def _has_validation_table(conn: sqlite3.Connection) -> bool:
+        # A store opened read-only that predates the table does not have it.
+        query = "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'validation'"
+        return conn.execute(query).fetchone() is not None
+
     # ---- reading --------------------------------------------------------------------
     def list(
         self, primitive: str | None = None, object_name: str | None = None
@@ -555,6 +615,7 @@ class DemoStore:
             query += " WHERE " + " AND ".join(clauses)
         with self._lock:
             rows = self._conn.execute(query + " ORDER BY created_s, demo_id", params).fetchall()
+        tallies = self.validation()
         return [
             DemoSummary(
                 demo_id=row[0],
@@ -565,6 +626,8 @@ class DemoStore:
                 feature_dim=row[5],
                 num_points=row[6],
                 created_s=row[7],
+                validation_held=tallies.get(row[0], (None, None))[0],
+                validation_grasps=tallies.get(row[0], (None, None))[1],
             )
             for row in rows
         ]

@@ -213,6 +213,7 @@ class PlannerService(Service):
                 voxel_m=CLOUD_VOXEL_M,
                 tau=request.tau,
                 demo_id=request.demo_id,
+                retrieval=request.retrieval,
                 exclude_objects=request.exclude_objects,
                 demo_view=request.demo_view,
             ),

@@ -35,9 +35,15 @@ from lensdff.shared.pipeline.record import scene_of
 
 METHODS: tuple[str, ...] = ("sampler", "none", "enhance", "lensdff")
 # Beyond the alignment ablations: multi-view test clouds (every test view that shows the
-# target, fused), single-view demos (the points of the demo's first view only) and the
-# planner's collision penalty (hand below the table plane).
-ABLATIONS: tuple[str, ...] = ("lensdff_multiview", "lensdff_single_view_demo", "lensdff_collision")
+# target, fused), single-view demos (the points of the demo's first view only), the
+# planner's collision penalty (hand below the table plane) and the paper's demo retrieval
+# (grasp feature against the test prompt) instead of distill's validated one.
+ABLATIONS: tuple[str, ...] = (
+    "lensdff_multiview",
+    "lensdff_single_view_demo",
+    "lensdff_collision",
+    "lensdff_language_retrieval",
+)
 ALL_METHODS: tuple[str, ...] = METHODS + ABLATIONS
 BUCKETS: tuple[str, ...] = ("3", "2", "1", "0")
 
@@ -165,6 +171,7 @@ def run_target(
                 fuse_views=method == "lensdff_multiview",
                 collision=True if method == "lensdff_collision" else None,
                 demo_view=0 if method == "lensdff_single_view_demo" else None,
+                retrieval="language" if method == "lensdff_language_retrieval" else None,
             ),
             timeout_s=timeout_s,
         )

@@ -225,11 +225,19 @@ def demo_main(args: argparse.Namespace) -> int:
                 timeout_s=args.timeout_s,
             )
             assert isinstance(listed, DemoList)
-            print(f"{'demo id':<40} {'object':<16} {'primitive':<12} {'points':>7}  prompt")
+            print(
+                f"{'demo id':<40} {'object':<16} {'primitive':<12} {'points':>7} "
+                f"{'validated':>9}  prompt"
+            )
             for d in listed.demos:
+                tally = (
+                    f"{d.validation_held}/{d.validation_grasps}"
+                    if d.validation_grasps is not None
+                    else ""
+                )
                 print(
                     f"{d.demo_id:<40} {d.object_name:<16} {d.primitive:<12} "
-                    f"{d.num_points if d.num_points is not None else '':>7}  {d.prompt}"
+                    f"{d.num_points if d.num_points is not None else '':>7} {tally:>9}  {d.prompt}"
                 )
         elif args.demo_command == "delete":
             deleted = client.request(

@@ -39,6 +39,12 @@ from lensdff.shared.pipeline.record import (
     scene_of,
 )
 from lensdff.shared.pipeline.report import grasp_pictures, success_table, write_report
+from lensdff.shared.pipeline.validation import (
+    VALIDATION_LAYOUTS,
+    needing_validation,
+    run_validation,
+    store_tallies,
+)
 from lensdff.shared.stack import LocalStack, default_run_dir, free_port, port_in_use
 from tqdm import tqdm
 
@@ -124,6 +130,18 @@ def ensure_demos(
     if missing:
         notes.append(f"no demo for {', '.join(sorted(missing))}: those targets will fail")
     return notes
+
+
+def ensure_validation(client: Client, num_grasps: int = 10) -> str:
+    """Validate the demos that "validated" retrieval can choose between and that have no
+    tally yet (`lensdff tune demos` for just those); returns what was done."""
+    demos, _ = usable_demos(client)
+    wanted = needing_validation(demos)
+    if not wanted:
+        return "every demo with a choice of retrieval has a validation tally"
+    tallies = run_validation(client, wanted, num_grasps, VALIDATION_LAYOUTS)
+    store_tallies(client, tallies)
+    return f"validated {len(tallies)} demos for retrieval (`lensdff tune demos` redoes all)"
 
 
 def _progress_bar(total: int) -> tuple[tqdm, object]:
@@ -224,7 +242,11 @@ def add_arguments(parser: argparse.ArgumentParser, *, main_job: bool) -> None:
     parser.add_argument("--out", type=Path, default=Path("lensdff-report"), help="report folder")
     parser.add_argument("--run-dir", type=Path, default=None, help="default ~/.lensdff/stack")
     parser.add_argument("--grasps", type=int, default=10, help="grasps per target (paper: 10)")
-    parser.add_argument("--full", action="store_true", help="all methods, 3 layouts, all demos")
+    parser.add_argument(
+        "--full",
+        action="store_true",
+        help="all methods, 3 layouts, all demos (validated for retrieval the first time)",
+    )
     parser.add_argument(
         "--methods", default=None, help=f"comma-separated subset of {', '.join(ALL_METHODS)}"
     )
@@ -266,6 +288,8 @@ def run(args: argparse.Namespace, *, main_job: bool) -> int:
         with stack.connect() as client:
             for note in ensure_demos(client, full=args.full, retry_failed=args.retry_demos):
                 print(note, flush=True)
+            if args.full:
+                print(ensure_validation(client), flush=True)
             result = benchmark(client, methods, layouts, args.grasps)
             if draw:  # the fields are asked of the services, so while the stack is up
                 fields = field_pictures(client, result, args.out)

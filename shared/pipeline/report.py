@@ -29,7 +29,7 @@ PAPER_ROWS: tuple[tuple[str, str, tuple[float | None, ...]], ...] = (
     ("enhance", "+ language enhancement", (34.2, None, None, None)),
     (
         "lensdff",
-        "LensDFF (+ test-time alignment; multi-view demo, single-view test)",
+        "LensDFF (+ test-time alignment; multi-view demo, single-view test; validated retrieval)",
         (40.8, 40.8, 41.7, 85.0),
     ),
     ("lensdff_single_view_demo", "single-view demo + single-view test", (30.0, None, None, None)),
@@ -38,6 +38,11 @@ PAPER_ROWS: tuple[tuple[str, str, tuple[float | None, ...]], ...] = (
         "lensdff_collision",
         "LensDFF + collision penalty (not in the paper)",
         (None, None, None, None),
+    ),
+    (
+        "lensdff_language_retrieval",
+        "LensDFF with the paper's demo retrieval (grasp feature vs prompt)",
+        (40.8, 40.8, 41.7, 85.0),
     ),
 )
 
@@ -216,7 +221,12 @@ def findings(result: BenchmarkResult) -> list[str]:
             + " %): "
             + ("ordered as in the paper." if ordered else "NOT strictly ordered as in the paper.")
         )
-    for extra in ("lensdff_multiview", "lensdff_single_view_demo", "lensdff_collision"):
+    for extra in (
+        "lensdff_multiview",
+        "lensdff_single_view_demo",
+        "lensdff_collision",
+        "lensdff_language_retrieval",
+    ):
         if extra in held and "lensdff" in held:
             lines.append(
                 f"{extra}: {100 * held[extra]:.1f} % against lensdff {100 * held['lensdff']:.1f} %."

@@ -1,4 +1,5 @@
 """`lensdff tune tau`: choose Eq. 2's threshold by grasp success in simulation (real2sim).
+(`lensdff tune demos`, each demo's validation tally: shared/pipeline/validation.py.)
 
 The validation split is the demo objects only (never a test object): each demo object is
 grasped, prompted as in its demo, with the demos of the *other* objects (its own are
@@ -28,9 +29,16 @@ from lensdff.shared.messages import (
     ObserveReply,
     ObserveRequest,
 )
-from lensdff.shared.pipeline.main_job import _stack_for, ensure_demos
+from lensdff.shared.pipeline.main_job import _stack_for, ensure_demos, usable_demos
 from lensdff.shared.pipeline.plan import demo_specs
 from lensdff.shared.pipeline.record import scene_of
+from lensdff.shared.pipeline.validation import (
+    VALIDATION_LAYOUTS,
+    run_validation,
+    store_tallies,
+    tally_table,
+    validation_layouts_arg,
+)
 from lensdff.shared.stack import default_run_dir
 from tqdm import tqdm
 
@@ -119,10 +127,22 @@ def best_tau(curve: list[tuple[float, float]], current: float) -> float:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=["tau"], help="what to tune")
-    parser.add_argument("--grasps", type=int, default=10, help="grasps per target and branch")
+    parser.add_argument(
+        "what",
+        choices=["tau", "demos"],
+        help="tau: Eq. 2's threshold; demos: each demo's validation tally for retrieval",
+    )
+    parser.add_argument(
+        "--grasps", type=int, default=10, help="grasps per target (and branch, for tau)"
+    )
+    parser.add_argument(
+        "--layouts",
+        type=validation_layouts_arg,
+        default=VALIDATION_LAYOUTS,
+        help="demos: validation layouts of the demo scenes, a count or a list (default 0,1)",
+    )
     parser.add_argument("--run-dir", type=Path, default=None, help="default ~/.lensdff/stack")
-    parser.add_argument("--dry-run", action="store_true", help="print the curve, write nothing")
+    parser.add_argument("--dry-run", action="store_true", help="print the results, write nothing")
     parser.add_argument(
         "--retry-demos",
         action="store_true",
@@ -130,7 +150,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def tune_demos(args: argparse.Namespace) -> int:
+    """Validate every usable demo, print the tallies, store them unless --dry-run."""
+    stack, started_here = _stack_for(args.run_dir or default_run_dir())
+    try:
+        with stack.connect() as client:
+            for note in ensure_demos(client, full=True, retry_failed=args.retry_demos):
+                print(note, flush=True)
+            demos, _ = usable_demos(client)
+            tallies = run_validation(client, demos, args.grasps, args.layouts)
+            if not args.dry_run:
+                store_tallies(client, tallies)
+    finally:
+        if started_here:
+            stack.down()
+    print(tally_table(tallies))
+    if not args.dry_run:
+        print(f"stored {len(tallies)} tallies; retrieval ranks by them from the next request")
+    held, grasps = sum(t.held for t in tallies.values()), sum(t.grasps for t in tallies.values())
+    print(f"demos={len(tallies)} validation_grasps={grasps} held={held}")
+    return 0
+
+
 def main(args: argparse.Namespace) -> int:
+    if args.what == "demos":
+        return tune_demos(args)
     from lensdff.distill.service import TAU_FILE, write_tau_file
 
     stack, started_here = _stack_for(args.run_dir or default_run_dir())

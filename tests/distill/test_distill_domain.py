@@ -271,3 +271,33 @@ def test_enhance_of_a_large_float16_cloud_matches_float64_reference():
     np.testing.assert_allclose(
         enhance(features, language), 1 / (1 + np.exp(-projection)), rtol=1e-5
     )
+
+
+def test_validated_retrieval_ranks_by_shrunk_success_then_cosine():
+    test_language = np.array([1.0, 0.0], np.float32)
+    candidates = [
+        ("close", np.array([1.0, 0.0], np.float32)),  # cos 1
+        ("far", np.array([0.0, 1.0], np.float32)),  # cos 0
+        ("unscored", np.array([1.0, 1.0], np.float32)),  # cos 0.707
+    ]
+    validation = {"close": (2, 20), "far": (14, 20), "elsewhere": (50, 50)}
+    result = retrieve(candidates, test_language, validation, prior_grasps=10)
+    pooled = 16 / 40  # only the candidates' tallies pool ("elsewhere" is no candidate)
+    by_id = {r.demo_id: r.validated for r in result.ranking}
+    assert by_id["far"] == pytest.approx((14 + 10 * pooled) / 30)
+    assert by_id["close"] == pytest.approx((2 + 10 * pooled) / 30)
+    assert by_id["unscored"] == pytest.approx(pooled)  # no tally: the pooled rate
+    assert [r.demo_id for r in result.ranking] == ["far", "unscored", "close"]
+    # Equal tallies fall back to the paper's cosine order.
+    tied = retrieve(candidates, test_language, {"close": (5, 10), "far": (5, 10)})
+    assert tied.best == "close"
+
+
+def test_validated_retrieval_without_tallies_is_the_papers_rule():
+    test_language = np.array([1.0, 0.0], np.float32)
+    candidates = [("a", np.array([0.2, 1.0], np.float32)), ("b", np.array([1.0, 0.1], np.float32))]
+    for validation in (None, {}, {"other-demo": (9, 10)}):
+        result = retrieve(candidates, test_language, validation)
+        assert result.best == "b" and all(r.validated is None for r in result.ranking)
+    with pytest.raises(BadRequestError, match="prior_grasps"):
+        retrieve(candidates, test_language, {"a": (1, 2)}, prior_grasps=0)

@@ -116,3 +116,39 @@ def test_the_single_view_is_counted_among_the_recorded_views() -> None:
     assert set(single_view(cloud, 2, "apple-pinch-1").view_index.tolist()) == {3}
     with pytest.raises(BadRequestError, match="has 3 recorded views"):
         single_view(cloud, 3, "apple-pinch-1")
+
+
+def test_validated_retrieval_follows_the_tallies_and_language_ignores_them(
+    service: DistillService,
+) -> None:
+    rng = np.random.default_rng(3)
+    backend = "embedded-minilm-v1@33333333"
+    first, second = _add(service, backend, rng), _add(service, backend, rng)
+    request = m.FieldRequest(
+        primitive="tripod",
+        backend=backend,
+        test_views=[_cloud(rng)],
+        test_language_feature=_unit(rng),
+    )
+    by_language = service.field(request)
+    assert by_language.retrieval_validated == {}  # no tallies yet: the paper's rule
+    best = by_language.demo.demo_id
+    other = second if best == first else first
+    reply = service.set_validation(m.DemoValidationRequest(demo_id=other, held=9, grasps=10))
+    assert (reply.demo.validation_held, reply.demo.validation_grasps) == (9, 10)
+    service.set_validation(m.DemoValidationRequest(demo_id=best, held=1, grasps=10))
+    validated = service.field(request)
+    assert validated.demo.demo_id == other
+    assert validated.retrieval_validated[other] > validated.retrieval_validated[best]
+    language = service.field(request.model_copy(update={"retrieval": "language"}))
+    assert language.demo.demo_id == best and language.retrieval_validated == {}
+    with pytest.raises(NotFoundError, match="no-such-demo"):
+        service.set_validation(m.DemoValidationRequest(demo_id="no-such-demo", held=1, grasps=2))
+
+
+def test_the_retrieval_rule_comes_from_the_environment(tmp_path: Path) -> None:
+    env = {"LENSDFF_DATA_DIR": str(tmp_path), "LENSDFF_DISTILL_RETRIEVAL": "language"}
+    settings = DistillSettings.from_env(env=env)
+    assert DistillService(RuntimeSettings(), settings).config.retrieval == "language"
+    with pytest.raises(BadRequestError, match="LENSDFF_DISTILL_RETRIEVAL='best'"):
+        DistillSettings.from_env(env={**env, "LENSDFF_DISTILL_RETRIEVAL": "best"})

@@ -427,3 +427,74 @@ def test_a_copy_of_the_store_directory_is_a_working_store(tmp_path):
         summary = store.add(make_record(0))
     shutil.copytree(tmp_path / "a", tmp_path / "b")
     assert DemoStore(tmp_path / "b").list() == [summary]
+
+
+def test_validation_tally_persists_replaces_and_goes_with_its_demo(tmp_path):
+    store = DemoStore(tmp_path)
+    first, second = store.add(make_record(0)).demo_id, store.add(make_record(1)).demo_id
+    assert store.validation() == {} and store.list()[0].validation_held is None
+    summary = store.set_validation(first, 3, 40)
+    assert (summary.validation_held, summary.validation_grasps) == (3, 40)
+    store.set_validation(first, 7, 20)  # replaces, does not add up
+    store.set_validation(second, 0, 10)
+    store.close()
+    reopened = DemoStore(tmp_path)
+    assert reopened.validation() == {first: (7, 20), second: (0, 10)}
+    listed = {d.demo_id: (d.validation_held, d.validation_grasps) for d in reopened.list()}
+    assert listed == {first: (7, 20), second: (0, 10)}
+    reopened.delete(second)
+    assert reopened.validation() == {first: (7, 20)}
+    # Export carries demos, not this robot's tallies.
+    reopened.export(tmp_path / "out.lensdff")
+    other = DemoStore(tmp_path / "other")
+    assert other.import_(tmp_path / "out.lensdff") == [first]
+    assert other.validation() == {}
+
+
+@pytest.mark.parametrize(
+    ("held", "grasps", "message"),
+    [
+        (5, 4, "held <= grasps"),
+        (-1, 4, "held <= grasps"),
+        (0, 0, "1 <= grasps"),
+        (1.5, 4, "integer"),
+    ],
+)
+def test_bad_validation_tallies_are_refused_and_change_nothing(tmp_path, held, grasps, message):
+    store = DemoStore(tmp_path)
+    demo_id = store.add(make_record(0)).demo_id
+    store.set_validation(demo_id, 1, 2)
+    with pytest.raises(BadRequestError, match=message):
+        store.set_validation(demo_id, held, grasps)
+    with pytest.raises(NotFoundError, match="no-such"):
+        store.set_validation("no-such", 1, 2)
+    assert store.validation() == {demo_id: (1, 2)}
+
+
+def _old_store_checks(data_dir: str, results) -> None:
+    _drop_privileges()
+    store = DemoStore(data_dir)
+    results.put((store.read_only, store.validation(), [d.demo_id for d in store.list()]))
+
+
+def test_a_store_made_before_the_validation_table_reads_and_gains_it(tmp_path):
+    data_dir = tmp_path / "old"
+    store = DemoStore(data_dir)
+    demo_id = store.add(make_record(0)).demo_id
+    store.close()
+    with sqlite3.connect(data_dir / DB_FILENAME) as conn:
+        conn.execute("DROP TABLE validation")
+    data_dir.chmod(0o555)
+    (data_dir / DB_FILENAME).chmod(0o444)
+    try:
+        results = SPAWN.Queue()
+        child = SPAWN.Process(target=_old_store_checks, args=(str(data_dir), results))
+        child.start()
+        child.join(timeout=120)
+        assert child.exitcode == 0
+        assert results.get(timeout=5) == (True, {}, [demo_id])
+    finally:
+        data_dir.chmod(0o755)
+        (data_dir / DB_FILENAME).chmod(0o644)
+    writable = DemoStore(data_dir)
+    assert writable.set_validation(demo_id, 2, 4).validation_held == 2

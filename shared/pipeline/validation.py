@@ -1,0 +1,214 @@
+"""`lensdff tune demos`: how well each demo transfers, for distill's "validated" retrieval.
+
+The paper retrieves, among the demos of the requested primitive, the one whose grasp
+feature is most cosine-similar to the test prompt. With this project's embedded
+vision-language model that choice is barely better than chance, while some demos transfer
+far better than others to every object (docs/benchmark.md, "Demo retrieval"). So each
+demo is measured the way `lensdff tune tau` measures tau, in simulation and on the demo
+objects only (never a test object): for every demo spec of the demo's primitive on
+*another* object, in each validation layout, the planner's `grasp` is asked with that demo
+named (`GraspRequest.demo_id`), the grasps are evaluated, and the demo's tally is how many
+of all those grasps held > 3 s. The tallies go to the demo store (`demos/validation`),
+where "validated" retrieval ranks by them (services/distill/domain.py `retrieve`).
+
+A tally measures the demo with the planner and evaluator as configured when it was made:
+run `lensdff tune demos` again after changing them.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from lensdff.shared.client import Client
+from lensdff.shared.errors import LensdffError
+from lensdff.shared.messages import (
+    DemoSummary,
+    DemoValidationReply,
+    DemoValidationRequest,
+    EvaluateReply,
+    EvaluateRequest,
+    GraspReply,
+    GraspRequest,
+    ObserveReply,
+    ObserveRequest,
+)
+from lensdff.shared.pipeline.plan import DEMO_SCENES, TEST_SCENE_SEED, DemoScene, DemoSpec
+from lensdff.shared.pipeline.record import scene_of
+from tqdm import tqdm
+
+HOLD_BUCKET = "3"
+# Layout k of a demo scene has seed `scene.seed + LAYOUT_SEED_STEP * k` (as the benchmark's
+# test layouts); they must stay below the test scenes' seeds.
+LAYOUT_SEED_STEP = 100
+MAX_VALIDATION_LAYOUT = (TEST_SCENE_SEED - 1 - max(s.seed for s in DEMO_SCENES)) // LAYOUT_SEED_STEP
+VALIDATION_LAYOUTS = (0, 1)  # the demo scenes as recorded, and one other placement
+
+
+@dataclass
+class Tally:
+    demo: DemoSummary
+    held: int = 0
+    grasps: int = 0
+    targets: int = 0  # validation (layout, object) pairs it was tried on
+    errors: int = 0  # requests that failed (their grasps count as not held)
+
+
+@dataclass(frozen=True)
+class Job:
+    """One validation target and the demos to try on it."""
+
+    scene: DemoScene
+    spec: DemoSpec
+    layout: int
+    demos: tuple[DemoSummary, ...]
+
+
+def jobs_for(demos: Sequence[DemoSummary], layouts: Sequence[int]) -> list[Job]:
+    """Every (layout, demo spec) with the given demos of its primitive on other objects."""
+    for layout in layouts:
+        if not 0 <= layout <= MAX_VALIDATION_LAYOUT:
+            raise ValueError(f"validation layout {layout} not in 0..{MAX_VALIDATION_LAYOUT}")
+    jobs = []
+    for layout in layouts:
+        for scene in DEMO_SCENES:
+            for spec in scene.demos:
+                tried = tuple(
+                    d
+                    for d in demos
+                    if d.primitive == spec.primitive and d.object_name != spec.object_name
+                )
+                if tried:
+                    jobs.append(Job(scene, spec, layout, tried))
+    return jobs
+
+
+def validate_demos(
+    client: Client,
+    demos: Sequence[DemoSummary],
+    *,
+    num_grasps: int = 10,
+    layouts: Sequence[int] = VALIDATION_LAYOUTS,
+    timeout_s: float = 300.0,
+    progress: Callable[[Tally, int], None] | None = None,
+) -> dict[str, Tally]:
+    """demo_id -> its tally over the validation targets; `progress(tally, held)` after each
+    request. A failed request (e.g. the object not found in any view) counts its grasps as
+    not held, as the benchmark does."""
+    tallies = {d.demo_id: Tally(d) for d in demos}
+    for job in jobs_for(demos, layouts):
+        scene = scene_of(
+            client, job.scene.seed + LAYOUT_SEED_STEP * job.layout, list(job.scene.objects)
+        )
+        views = client.request(
+            "evaluator",
+            "observe",
+            ObserveRequest(scene=scene, view_set="test", target=job.spec.object_name),
+            timeout_s=timeout_s,
+        )
+        assert isinstance(views, ObserveReply)
+        for demo in job.demos:
+            tally = tallies[demo.demo_id]
+            held = 0
+            try:
+                reply = client.request(
+                    "planner",
+                    "grasp",
+                    GraspRequest(
+                        prompt=job.spec.prompt,
+                        primitive=job.spec.primitive,  # type: ignore[arg-type]
+                        observations=views.observations,
+                        num_grasps=num_grasps,
+                        table_z_m=scene.table_height_m,
+                        demo_id=demo.demo_id,
+                    ),
+                    timeout_s=timeout_s,
+                )
+                assert isinstance(reply, GraspReply)
+                evaluated = client.request(
+                    "evaluator",
+                    "evaluate",
+                    EvaluateRequest(scene=scene, target=job.spec.object_name, grasps=reply.grasps),
+                    timeout_s=timeout_s,
+                )
+                assert isinstance(evaluated, EvaluateReply)
+                held = sum(bool(r.held_over_s.get(HOLD_BUCKET)) for r in evaluated.results)
+            except LensdffError:
+                tally.errors += 1
+            tally.held += held
+            tally.grasps += num_grasps
+            tally.targets += 1
+            if progress is not None:
+                progress(tally, held)
+    return tallies
+
+
+def run_validation(
+    client: Client, demos: list[DemoSummary], num_grasps: int, layouts: tuple[int, ...]
+) -> dict[str, Tally]:
+    """`validate_demos` with a progress bar over the requests."""
+    total = sum(len(job.demos) for job in jobs_for(demos, layouts))
+    with tqdm(total=total, desc="validating demos", unit="request") as bar:
+
+        def update(tally: Tally, held: int) -> None:
+            bar.set_postfix_str(f"{tally.demo.demo_id} held {held}/{num_grasps}")
+            bar.update()
+
+        return validate_demos(
+            client, demos, num_grasps=num_grasps, layouts=layouts, progress=update
+        )
+
+
+def store_tallies(client: Client, tallies: dict[str, Tally], timeout_s: float = 60.0) -> None:
+    for tally in tallies.values():
+        if tally.grasps:
+            reply = client.request(
+                "distill",
+                "demos/validation",
+                DemoValidationRequest(
+                    demo_id=tally.demo.demo_id, held=tally.held, grasps=tally.grasps
+                ),
+                timeout_s=timeout_s,
+            )
+            assert isinstance(reply, DemoValidationReply)
+
+
+def needing_validation(demos: Sequence[DemoSummary]) -> list[DemoSummary]:
+    """Demos without a tally whose primitive has a choice (two or more demos): retrieval
+    among one demo needs none."""
+    by_primitive: dict[str, int] = {}
+    for demo in demos:
+        by_primitive[demo.primitive] = by_primitive.get(demo.primitive, 0) + 1
+    return [d for d in demos if d.validation_grasps is None and by_primitive[d.primitive] > 1]
+
+
+def tally_table(tallies: dict[str, Tally]) -> str:
+    lines = [f"{'demo':<36} {'primitive':<12} {'held':>5} {'grasps':>7} {'rate':>7}"]
+    for tally in sorted(tallies.values(), key=lambda t: (t.demo.primitive, -t.held)):
+        rate = f"{100 * tally.held / tally.grasps:5.1f} %" if tally.grasps else "      -"
+        lines.append(
+            f"{tally.demo.demo_id:<36} {tally.demo.primitive:<12} {tally.held:>5} "
+            f"{tally.grasps:>7} {rate:>7}" + (f"  ({tally.errors} failed)" if tally.errors else "")
+        )
+    return "\n".join(lines)
+
+
+def validation_layouts_arg(text: str) -> tuple[int, ...]:
+    """`--layouts` of `lensdff tune demos`: a count (2: layouts 0, 1) or a list (0,3)."""
+    try:
+        layouts = tuple(int(p) for p in text.split(",")) if "," in text else tuple(range(int(text)))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--layouts takes a count (2) or a list (0,3), got {text!r}"
+        ) from None
+    if (
+        not layouts
+        or len(set(layouts)) != len(layouts)
+        or not all(0 <= k <= MAX_VALIDATION_LAYOUT for k in layouts)
+    ):
+        raise argparse.ArgumentTypeError(
+            f"--layouts must name validation layouts in 0..{MAX_VALIDATION_LAYOUT}, none "
+            f"twice, got {text!r}"
+        )
+    return layouts

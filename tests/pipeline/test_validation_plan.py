@@ -1,0 +1,71 @@
+"""`lensdff tune demos`: which demos are tried where, and the --layouts argument."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+from lensdff.shared import messages as m
+from lensdff.shared.pipeline.plan import DEMO_SCENES, TEST_SCENE_SEED, demo_specs
+from lensdff.shared.pipeline.validation import (
+    LAYOUT_SEED_STEP,
+    MAX_VALIDATION_LAYOUT,
+    jobs_for,
+    needing_validation,
+    validation_layouts_arg,
+)
+
+
+def _demo(demo_id: str, object_name: str, primitive: str, grasps: int | None = None):
+    return m.DemoSummary(
+        demo_id=demo_id,
+        object_name=object_name,
+        prompt=f"a {object_name}",
+        primitive=primitive,
+        backend="b",
+        feature_dim=4,
+        created_s=0.0,
+        validation_held=None if grasps is None else 0,
+        validation_grasps=grasps,
+    )
+
+
+def test_a_demo_is_tried_on_every_spec_of_its_primitive_but_its_own_object():
+    mug = _demo("mug-hook", "mug", "hook")
+    pitcher = _demo("pitcher-hook", "pitcher", "hook")
+    jobs = jobs_for([mug, pitcher], layouts=(0, 2))
+    hook_specs = [(s, spec) for s, spec in demo_specs() if spec.primitive == "hook"]
+    assert len(jobs) == 2 * len(hook_specs)
+    for job in jobs:
+        assert job.spec.primitive == "hook" and job.layout in (0, 2)
+        assert all(d.object_name != job.spec.object_name for d in job.demos)
+    on_hammer = [j for j in jobs if j.spec.object_name == "hammer"]
+    assert on_hammer and all(
+        [d.demo_id for d in j.demos] == ["mug-hook", "pitcher-hook"] for j in on_hammer
+    )
+    with pytest.raises(ValueError, match="validation layout"):
+        jobs_for([mug], layouts=(MAX_VALIDATION_LAYOUT + 1,))
+
+
+def test_validation_layouts_stay_below_the_test_scene_seeds():
+    highest = max(s.seed for s in DEMO_SCENES) + LAYOUT_SEED_STEP * MAX_VALIDATION_LAYOUT
+    assert highest < TEST_SCENE_SEED
+    assert highest + LAYOUT_SEED_STEP >= TEST_SCENE_SEED
+
+
+def test_only_unvalidated_demos_with_a_choice_need_validation():
+    demos = [
+        _demo("a", "mug", "pinch"),
+        _demo("b", "bowl", "pinch", grasps=80),
+        _demo("c", "apple", "pinch"),
+        _demo("d", "mug", "hook"),  # the only hook demo: retrieval has no choice
+    ]
+    assert [d.demo_id for d in needing_validation(demos)] == ["a", "c"]
+
+
+def test_layouts_argument():
+    assert validation_layouts_arg("2") == (0, 1)
+    assert validation_layouts_arg("0,3") == (0, 3)
+    for bad in ("x", "0", "1,1", str(MAX_VALIDATION_LAYOUT + 2), f"0,{MAX_VALIDATION_LAYOUT + 1}"):
+        with pytest.raises(argparse.ArgumentTypeError, match="--layouts"):
+            validation_layouts_arg(bad)
