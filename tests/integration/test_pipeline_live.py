@@ -141,6 +141,34 @@ def test_record_demo_then_grasp_a_novel_object(client: Client) -> None:
         )
 
 
+def test_demo_validation_tallies_are_stored_and_listed(client: Client) -> None:
+    from lensdff.shared.pipeline.validation import jobs_for, store_tallies, validate_demos
+
+    listed = client.request("distill", "demos/list", m.DemoListRequest(primitive="cylindrical"))
+    assert isinstance(listed, m.DemoList)
+    demo = next(d for d in listed.demos if d.object_name == DEMO_OBJECT)
+    jobs = jobs_for([demo], layouts=(0,))
+    seen = []
+    tallies = validate_demos(
+        client, [demo], num_grasps=1, layouts=(0,), progress=lambda t, held: seen.append(held)
+    )
+    tally = tallies[demo.demo_id]
+    assert tally.targets == len(jobs) == len(seen) and tally.grasps == len(jobs)
+    assert tally.held == sum(seen) and DEMO_OBJECT not in {j.spec.object_name for j in jobs}
+    store_tallies(client, tallies)
+    relisted = client.request("distill", "demos/list", m.DemoListRequest(primitive="cylindrical"))
+    assert isinstance(relisted, m.DemoList)
+    (stored,) = [d for d in relisted.demos if d.demo_id == demo.demo_id]
+    assert (stored.validation_held, stored.validation_grasps) == (tally.held, tally.grasps)
+    with pytest.raises(BadRequestError, match="held"):
+        client.request_bytes(
+            "distill",
+            "demos/validation",
+            json.dumps({"demo_id": demo.demo_id, "held": 5, "grasps": 2}).encode(),
+            encoding="application/json",
+        )
+
+
 def test_grasp_without_a_demo_of_the_primitive_is_not_found(client: Client) -> None:
     scene = scene_of(client, 2000, TEST_OBJECTS)
     with pytest.raises(NotFoundError, match="no lumbrical demo"):
