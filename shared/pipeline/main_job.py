@@ -31,7 +31,13 @@ from lensdff.shared.pipeline.bench import (
 )
 from lensdff.shared.pipeline.failures import DemoFailures, failure_key
 from lensdff.shared.pipeline.figures import field_pictures
-from lensdff.shared.pipeline.plan import TEST_SCENES, DemoScene, DemoSpec, demo_specs
+from lensdff.shared.pipeline.plan import (
+    TEST_SCENES,
+    DemoScene,
+    DemoSpec,
+    demo_specs,
+    quick_first,
+)
 from lensdff.shared.pipeline.record import (
     NoHoldingGraspError,
     RecordSettings,
@@ -89,7 +95,7 @@ def ensure_demos(
     wanted: list[tuple[DemoScene, DemoSpec]] = []
     notes = []
     remembered = 0
-    for scene, spec in demo_specs():
+    for scene, spec in demo_specs() if full else quick_first(demo_specs()):
         if (spec.object_name, spec.primitive, spec.prompt) in have:
             continue
         if not full and spec.primitive not in needed_primitives():

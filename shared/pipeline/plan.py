@@ -148,5 +148,23 @@ TEST_OBJECTS = frozenset(o for scene in TEST_SCENES for o in scene.objects)
 assert not DEMO_OBJECTS & TEST_OBJECTS, "demo and test objects must be disjoint"
 
 
+# The quick main job's demo set, one per primitive: the demo of each primitive that held
+# most often on the *other demo objects* in the last `lensdff tune demos` (docs/benchmark.md,
+# "Demo retrieval"; no test object took part). If one cannot be recorded, the next spec of
+# its primitive in DEMO_SCENES' order is.
+QUICK_DEMOS: tuple[DemoSpec, ...] = (
+    DemoSpec("water bottle", "cylindrical", "a water bottle"),
+    DemoSpec("pitcher", "hook", "the handle of a pitcher"),
+    DemoSpec("water bottle", "pinch", "a water bottle"),
+    DemoSpec("water bottle", "tripod", "a water bottle"),
+    DemoSpec("pitcher", "lumbrical", "a pitcher"),
+)
+
+
 def demo_specs() -> list[tuple[DemoScene, DemoSpec]]:
     return [(scene, spec) for scene in DEMO_SCENES for spec in scene.demos]
+
+
+def quick_first(specs: list[tuple[DemoScene, DemoSpec]]) -> list[tuple[DemoScene, DemoSpec]]:
+    """`specs` with those of QUICK_DEMOS first (in their table order), the rest after."""
+    return sorted(specs, key=lambda scene_spec: scene_spec[1] not in QUICK_DEMOS)

@@ -69,3 +69,17 @@ def test_layouts_argument():
     for bad in ("x", "0", "1,1", str(MAX_VALIDATION_LAYOUT + 2), f"0,{MAX_VALIDATION_LAYOUT + 1}"):
         with pytest.raises(argparse.ArgumentTypeError, match="--layouts"):
             validation_layouts_arg(bad)
+
+
+def test_the_quick_demo_set_is_one_table_spec_per_needed_primitive_and_comes_first():
+    from lensdff.shared.pipeline.main_job import needed_primitives
+    from lensdff.shared.pipeline.plan import QUICK_DEMOS, quick_first
+
+    specs = demo_specs()
+    assert set(QUICK_DEMOS) <= {spec for _, spec in specs}
+    assert sorted(s.primitive for s in QUICK_DEMOS) == sorted(needed_primitives())
+    ordered = quick_first(specs)
+    assert [spec for _, spec in ordered[: len(QUICK_DEMOS)]] == [
+        spec for _, spec in specs if spec in QUICK_DEMOS
+    ]
+    assert sorted(map(str, ordered)) == sorted(map(str, specs))  # nothing lost or added
