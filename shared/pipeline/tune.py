@@ -36,6 +36,7 @@ from lensdff.shared.pipeline.validation import (
     VALIDATION_LAYOUTS,
     run_validation,
     store_tallies,
+    tally_chart,
     tally_table,
     validation_layouts_arg,
 )
@@ -141,6 +142,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=VALIDATION_LAYOUTS,
         help="demos: validation layouts of the demo scenes, a count or a list (default 0,1)",
     )
+    parser.add_argument(
+        "--chart",
+        type=Path,
+        default=Path("lensdff-report/demo-validation.png"),
+        help="demos: where to draw the tallies",
+    )
     parser.add_argument("--run-dir", type=Path, default=None, help="default ~/.lensdff/stack")
     parser.add_argument("--dry-run", action="store_true", help="print the results, write nothing")
     parser.add_argument(
@@ -165,6 +172,7 @@ def tune_demos(args: argparse.Namespace) -> int:
         if started_here:
             stack.down()
     print(tally_table(tallies))
+    print(f"chart: {tally_chart(tallies, args.chart)}")
     if not args.dry_run:
         print(f"stored {len(tallies)} tallies; retrieval ranks by them from the next request")
     held, grasps = sum(t.held for t in tallies.values()), sum(t.grasps for t in tallies.values())

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 from lensdff.shared.client import Client
 from lensdff.shared.errors import LensdffError
@@ -192,6 +193,37 @@ def tally_table(tallies: dict[str, Tally]) -> str:
             f"{tally.grasps:>7} {rate:>7}" + (f"  ({tally.errors} failed)" if tally.errors else "")
         )
     return "\n".join(lines)
+
+
+def tally_chart(tallies: dict[str, Tally], path: Path) -> Path:
+    """A bar per demo, grouped by primitive: the fraction of its validation grasps held."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = sorted(
+        (t for t in tallies.values() if t.grasps),
+        key=lambda t: (t.demo.primitive, -t.held / t.grasps),
+    )
+    primitives = sorted({t.demo.primitive for t in rows})
+    colours = {p: plt.get_cmap("tab10")(k) for k, p in enumerate(primitives)}
+    fig, ax = plt.subplots(figsize=(7, 0.32 * len(rows) + 1.2), dpi=120)
+    rates = [100 * t.held / t.grasps for t in rows]
+    ax.barh(range(len(rows)), rates, color=[colours[t.demo.primitive] for t in rows])
+    for k, tally in enumerate(rows):
+        ax.text(rates[k] + 1, k, f"{tally.held}/{tally.grasps}", va="center", fontsize=7)
+    ax.set_yticks(range(len(rows)))
+    ax.set_yticklabels([f"{t.demo.object_name} ({t.demo.primitive})" for t in rows], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlim(0, 100)
+    ax.set_xlabel("validation grasps held > 3 s (%)")
+    ax.set_title("demos on the other demo objects (lensdff tune demos)", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
 
 
 def validation_layouts_arg(text: str) -> tuple[int, ...]:

@@ -83,3 +83,18 @@ def test_the_quick_demo_set_is_one_table_spec_per_needed_primitive_and_comes_fir
         spec for _, spec in specs if spec in QUICK_DEMOS
     ]
     assert sorted(map(str, ordered)) == sorted(map(str, specs))  # nothing lost or added
+
+
+def test_the_tally_chart_is_a_png_with_a_bar_per_measured_demo(tmp_path):
+    from lensdff.shared.pipeline.validation import Tally, tally_chart, tally_table
+
+    tallies = {
+        "a": Tally(_demo("a", "mug", "pinch"), held=30, grasps=80, targets=8),
+        "b": Tally(_demo("b", "bowl", "pinch"), held=50, grasps=80, targets=8),
+        "c": Tally(_demo("c", "mug", "hook")),  # nothing to try it on: no bar
+    }
+    path = tally_chart(tallies, tmp_path / "chart.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 5_000
+    table = tally_table(tallies).splitlines()
+    assert table[1].startswith("c ") and "-" in table[1]  # hook first, no rate
+    assert table[2].startswith("b ") and "62.5 %" in table[2]
