@@ -27,6 +27,7 @@ from lensdff.shared.config import runtime_settings
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.messages import (
     PRIMITIVES,
+    RETRIEVAL_RULES,
     DemoAddReply,
     DemoAddRequest,
     DemoDeleteReply,
@@ -264,6 +265,13 @@ def add_grasp_arguments(grasp: argparse.ArgumentParser) -> None:
         help="feature alignment mode (the ablations)",
     )
     grasp.add_argument("--num-grasps", type=int, default=10)
+    grasp.add_argument(
+        "--retrieval",
+        choices=RETRIEVAL_RULES,
+        default=None,
+        help="how distill picks the demo (default: the service's, validated)",
+    )
+    grasp.add_argument("--demo-id", default=None, help="use this demo instead of retrieval")
     grasp.add_argument("--evaluate", action="store_true", help="run the grasps in the evaluator")
     grasp.add_argument("--render", type=Path, default=None, help="draw the best grasp (PNG)")
     grasp.add_argument("--timeout-s", type=float, default=300.0)
@@ -304,6 +312,8 @@ def grasp_main(args: argparse.Namespace) -> int:
                 num_grasps=args.num_grasps,
                 mode=args.alignment,
                 table_z_m=scene.table_height_m,
+                retrieval=args.retrieval,
+                demo_id=args.demo_id,
             ),
             timeout_s=args.timeout_s,
         )
