@@ -374,13 +374,17 @@ class DemoDeleteReply(Message):
     demo_id: str
 
 
+# A demo's validation tally (`lensdff tune demos`) is at most this many grasps.
+MAX_VALIDATION_GRASPS = 1_000_000
+
+
 class DemoValidationRequest(Message):
     """Of `grasps` simulated grasps planned with the demo on validation objects, `held`
     held > 3 s (`lensdff tune demos`); replaces the demo's earlier tally."""
 
     demo_id: DemoId
-    held: int = Field(ge=0, le=1_000_000)
-    grasps: int = Field(ge=1, le=1_000_000)
+    held: int = Field(ge=0, le=MAX_VALIDATION_GRASPS)
+    grasps: int = Field(ge=1, le=MAX_VALIDATION_GRASPS)
 
 
 class DemoValidationReply(Message):

@@ -40,7 +40,8 @@ import sqlite3
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from types import TracebackType
@@ -48,7 +49,12 @@ from types import TracebackType
 import numpy as np
 from lensdff.distill.domain import Cloud
 from lensdff.shared.errors import BadRequestError, NotFoundError, UnavailableError
-from lensdff.shared.messages import NUM_HAND_JOINTS, PRIMITIVES, DemoSummary
+from lensdff.shared.messages import (
+    MAX_VALIDATION_GRASPS,
+    NUM_HAND_JOINTS,
+    PRIMITIVES,
+    DemoSummary,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -313,8 +319,6 @@ CREATE TABLE IF NOT EXISTS validation (
     updated_s REAL NOT NULL
 );
 """
-# A demo's validation tally (`lensdff tune demos`) is at most this many grasps.
-MAX_VALIDATION_GRASPS = 1_000_000
 _INDEX_COLUMNS = (
     "demo_id",
     "object_name",
@@ -525,6 +529,22 @@ class DemoStore:
                 ) from None
         return written
 
+    @contextmanager
+    def _transaction(self) -> Iterator[sqlite3.Connection]:
+        """One write transaction under the lock (BEGIN IMMEDIATE ... COMMIT, ROLLBACK on
+        any error); a store that cannot be written raises UnavailableError."""
+        with self._lock:
+            try:
+                self._conn.execute("BEGIN IMMEDIATE")
+                try:
+                    yield self._conn
+                    self._conn.execute("COMMIT")
+                except BaseException:
+                    self._conn.execute("ROLLBACK")
+                    raise
+            except sqlite3.OperationalError as error:
+                raise UnavailableError(f"cannot write demo store {self.path}: {error}") from None
+
     def _exists(self, demo_id: str) -> bool:
         row = self._conn.execute("SELECT 1 FROM demos WHERE demo_id = ?", (demo_id,)).fetchone()
         return row is not None
@@ -533,17 +553,8 @@ class DemoStore:
         """Remove a demo and its arrays; NotFoundError if there is none with that id."""
         validate_demo_id(demo_id)
         self._writable()
-        with self._lock:
-            try:
-                self._conn.execute("BEGIN IMMEDIATE")
-                try:
-                    cursor = self._conn.execute("DELETE FROM demos WHERE demo_id = ?", (demo_id,))
-                    self._conn.execute("COMMIT")
-                except BaseException:
-                    self._conn.execute("ROLLBACK")
-                    raise
-            except sqlite3.OperationalError as error:
-                raise UnavailableError(f"cannot write demo store {self.path}: {error}") from None
+        with self._transaction() as conn:
+            cursor = conn.execute("DELETE FROM demos WHERE demo_id = ?", (demo_id,))
         if cursor.rowcount == 0:
             raise NotFoundError(f"no demo {demo_id!r} in the store")
         logger.info("deleted demo %s", demo_id)
@@ -561,25 +572,16 @@ class DemoStore:
                 f"{MAX_VALIDATION_GRASPS}, got held={held} grasps={grasps}"
             )
         self._writable()
-        with self._lock:
-            try:
-                self._conn.execute("BEGIN IMMEDIATE")
-                try:
-                    if not self._exists(demo_id):
-                        raise NotFoundError(f"no demo {demo_id!r} in the store")
-                    self._conn.execute(
-                        "INSERT OR REPLACE INTO validation (demo_id, held, grasps, updated_s) "
-                        "VALUES (?, ?, ?, ?)",
-                        (demo_id, held, grasps, time.time()),
-                    )
-                    self._conn.execute("COMMIT")
-                except BaseException:
-                    self._conn.execute("ROLLBACK")
-                    raise
-            except sqlite3.OperationalError as error:
-                raise UnavailableError(f"cannot write demo store {self.path}: {error}") from None
+        with self._transaction() as conn:
+            if not self._exists(demo_id):
+                raise NotFoundError(f"no demo {demo_id!r} in the store")
+            conn.execute(
+                "INSERT OR REPLACE INTO validation (demo_id, held, grasps, updated_s) "
+                "VALUES (?, ?, ?, ?)",
+                (demo_id, held, grasps, time.time()),
+            )
         logger.info("validation of demo %s: %d of %d held", demo_id, held, grasps)
-        (summary,) = [d for d in self.list() if d.demo_id == demo_id]
+        (summary,) = self._summaries(["demo_id = ?"], [demo_id])
         return summary
 
     def validation(self) -> dict[str, tuple[int, int]]:
@@ -603,7 +605,6 @@ class DemoStore:
         """Summaries of the demos, oldest first, optionally of one primitive / object."""
         if primitive is not None and primitive not in PRIMITIVES:
             raise BadRequestError(f"unknown primitive {primitive!r}; expected {PRIMITIVES}")
-        query = f"SELECT {', '.join(_INDEX_COLUMNS)} FROM demos"
         clauses, params = [], []
         if primitive is not None:
             clauses.append("primitive = ?")
@@ -611,11 +612,20 @@ class DemoStore:
         if object_name is not None:
             clauses.append("object_name = ?")
             params.append(object_name)
-        if clauses:
-            query += " WHERE " + " AND ".join(clauses)
+        return self._summaries(clauses, params)
+
+    def _summaries(
+        self, clauses: builtins.list[str], params: builtins.list[str]
+    ) -> builtins.list[DemoSummary]:
+        """Summaries (with their validation tallies) of the demos matching every clause."""
         with self._lock:
-            rows = self._conn.execute(query + " ORDER BY created_s, demo_id", params).fetchall()
-        tallies = self.validation()
+            tally = "v.held, v.grasps" if self._has_validation_table(self._conn) else "NULL, NULL"
+            query = f"SELECT {', '.join('d.' + c for c in _INDEX_COLUMNS)}, {tally} FROM demos d"
+            if tally != "NULL, NULL":
+                query += " LEFT JOIN validation v ON v.demo_id = d.demo_id"
+            if clauses:
+                query += " WHERE " + " AND ".join(f"d.{c}" for c in clauses)
+            rows = self._conn.execute(query + " ORDER BY d.created_s, d.demo_id", params).fetchall()
         return [
             DemoSummary(
                 demo_id=row[0],
@@ -626,8 +636,8 @@ class DemoStore:
                 feature_dim=row[5],
                 num_points=row[6],
                 created_s=row[7],
-                validation_held=tallies.get(row[0], (None, None))[0],
-                validation_grasps=tallies.get(row[0], (None, None))[1],
+                validation_held=row[9],
+                validation_grasps=row[10],
             )
             for row in rows
         ]

@@ -12,6 +12,7 @@ many were held longer than 0/1/2/3 s. The same scenes and seeds for every method
 
 from __future__ import annotations
 
+import argparse
 import json
 import statistics
 import time
@@ -134,9 +135,40 @@ class BenchmarkResult:
 MAX_LAYOUT = 900
 
 
+# Layout k of a scene (test or demo) has seed `scene seed + LAYOUT_SEED_STEP * k`.
+LAYOUT_SEED_STEP = 100
+
+
 def layout_seed(scene: TestScene, layout: int) -> int:
     """Scene seed of a layout: the same objects, placed differently for each layout."""
-    return scene.seed + 100 * layout
+    return scene.seed + LAYOUT_SEED_STEP * layout
+
+
+def parse_layouts(text: str, limit: int) -> tuple[int, ...]:
+    """A `--layouts` argument: "3" -> (0, 1, 2); "3,5" -> (3, 5); "3-5" -> (3, 4, 5); each
+    layout in 0..limit - 1, none twice (argparse.ArgumentTypeError otherwise)."""
+    try:
+        if "," in text:
+            layouts = tuple(int(part) for part in text.split(","))
+        elif "-" in text.strip("-"):
+            first, last = (int(part) for part in text.split("-"))
+            layouts = tuple(range(first, last + 1))
+        else:
+            layouts = tuple(range(int(text)))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--layouts takes a count (3), a list (3,4) or a range (3-7), got {text!r}"
+        ) from None
+    if (
+        not layouts
+        or min(layouts) < 0
+        or max(layouts) >= limit
+        or len(set(layouts)) != len(layouts)
+    ):
+        raise argparse.ArgumentTypeError(
+            f"--layouts must name at least one layout in 0..{limit - 1}, none twice, got {text!r}"
+        )
+    return layouts
 
 
 def run_target(

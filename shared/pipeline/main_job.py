@@ -27,6 +27,7 @@ from lensdff.shared.pipeline.bench import (
     METHODS,
     BenchmarkResult,
     TargetOutcome,
+    parse_layouts,
     run_benchmark,
 )
 from lensdff.shared.pipeline.failures import DemoFailures, failure_key
@@ -218,30 +219,8 @@ def _stack_for(run_dir: Path) -> tuple[LocalStack, bool]:
 
 
 def layouts_arg(text: str) -> tuple[int, ...]:
-    """`--layouts`: "3" -> (0, 1, 2); "3,5" -> (3, 5); "3-5" -> (3, 4, 5)."""
-    try:
-        if "," in text:
-            layouts = tuple(int(part) for part in text.split(","))
-        elif "-" in text.strip("-"):
-            first, last = (int(part) for part in text.split("-"))
-            layouts = tuple(range(first, last + 1))
-        else:
-            layouts = tuple(range(int(text)))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"--layouts takes a count (3), a list (3,4) or a range (3-7), got {text!r}"
-        ) from None
-    if (
-        not layouts
-        or min(layouts) < 0
-        or max(layouts) >= MAX_LAYOUT
-        or len(set(layouts)) != len(layouts)
-    ):
-        raise argparse.ArgumentTypeError(
-            f"--layouts must name at least one layout in 0..{MAX_LAYOUT - 1}, none twice,"
-            f" got {text!r}"
-        )
-    return layouts
+    """`--layouts` of the benchmark: a count, a list or a range of test layouts."""
+    return parse_layouts(text, MAX_LAYOUT)
 
 
 def add_arguments(parser: argparse.ArgumentParser, *, main_job: bool) -> None:

@@ -21,9 +21,6 @@ import numpy as np
 from lensdff.shared.client import Client
 from lensdff.shared.errors import LensdffError
 from lensdff.shared.messages import (
-    EvaluateReply,
-    EvaluateRequest,
-    GraspReply,
     GraspRequest,
     Health,
     ObserveReply,
@@ -34,6 +31,7 @@ from lensdff.shared.pipeline.plan import demo_specs
 from lensdff.shared.pipeline.record import scene_of
 from lensdff.shared.pipeline.validation import (
     VALIDATION_LAYOUTS,
+    grasp_and_count,
     run_validation,
     store_tallies,
     tally_chart,
@@ -44,7 +42,6 @@ from lensdff.shared.stack import default_run_dir
 from tqdm import tqdm
 
 TAU_GRID = tuple(round(t, 2) for t in np.arange(0.0, 1.0001, 0.05))
-HOLD_BUCKET = "3"
 
 
 @dataclass
@@ -56,19 +53,6 @@ class ValidationOutcome:
     held_fused: int  # ... with the fused vector on both sides
     grasps: int
     error: str | None = None
-
-
-def _held(client: Client, scene, target: str, request: GraspRequest, timeout_s: float):  # type: ignore[no-untyped-def]
-    reply = client.request("planner", "grasp", request, timeout_s=timeout_s)
-    assert isinstance(reply, GraspReply)
-    evaluated = client.request(
-        "evaluator",
-        "evaluate",
-        EvaluateRequest(scene=scene, target=target, grasps=reply.grasps),
-        timeout_s=timeout_s,
-    )
-    assert isinstance(evaluated, EvaluateReply)
-    return reply, sum(bool(r.held_over_s.get(HOLD_BUCKET)) for r in evaluated.results)
 
 
 def validate(client: Client, num_grasps: int, timeout_s: float = 300.0) -> list[ValidationOutcome]:
@@ -91,10 +75,10 @@ def validate(client: Client, num_grasps: int, timeout_s: float = 300.0) -> list[
             exclude_objects=[spec.object_name],
         )
         try:
-            own, held_own = _held(
+            own, held_own = grasp_and_count(
                 client, scene, spec.object_name, GraspRequest(**common, tau=-1.0), timeout_s
             )
-            _, held_fused = _held(
+            _, held_fused = grasp_and_count(
                 client, scene, spec.object_name, GraspRequest(**common, tau=1.0), timeout_s
             )
         except LensdffError as error:
@@ -140,7 +124,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--layouts",
         type=validation_layouts_arg,
         default=VALIDATION_LAYOUTS,
-        help="demos: validation layouts of the demo scenes, a count or a list (default 0,1)",
+        help="demos: validation layouts of the demo scenes, a count, list or range (default 0,1)",
     )
     parser.add_argument(
         "--chart",

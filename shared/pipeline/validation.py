@@ -17,7 +17,6 @@ run `lensdff tune demos` again after changing them.
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,15 +33,15 @@ from lensdff.shared.messages import (
     GraspRequest,
     ObserveReply,
     ObserveRequest,
+    Scene,
 )
+from lensdff.shared.pipeline.bench import LAYOUT_SEED_STEP, parse_layouts
 from lensdff.shared.pipeline.plan import DEMO_SCENES, TEST_SCENE_SEED, DemoScene, DemoSpec
-from lensdff.shared.pipeline.record import scene_of
+from lensdff.shared.pipeline.record import HOLD_BUCKET, scene_of
 from tqdm import tqdm
 
-HOLD_BUCKET = "3"
-# Layout k of a demo scene has seed `scene.seed + LAYOUT_SEED_STEP * k` (as the benchmark's
-# test layouts); they must stay below the test scenes' seeds.
-LAYOUT_SEED_STEP = 100
+# Layout k of a demo scene has seed `scene.seed + LAYOUT_SEED_STEP * k`, as the test
+# layouts; they must stay below the test scenes' seeds.
 MAX_VALIDATION_LAYOUT = (TEST_SCENE_SEED - 1 - max(s.seed for s in DEMO_SCENES)) // LAYOUT_SEED_STEP
 VALIDATION_LAYOUTS = (0, 1)  # the demo scenes as recorded, and one other placement
 
@@ -85,6 +84,22 @@ def jobs_for(demos: Sequence[DemoSummary], layouts: Sequence[int]) -> list[Job]:
     return jobs
 
 
+def grasp_and_count(
+    client: Client, scene: Scene, target: str, request: GraspRequest, timeout_s: float
+) -> tuple[GraspReply, int]:
+    """Ask `grasp`, evaluate its grasps on `target`; the reply and how many held > 3 s."""
+    reply = client.request("planner", "grasp", request, timeout_s=timeout_s)
+    assert isinstance(reply, GraspReply)
+    evaluated = client.request(
+        "evaluator",
+        "evaluate",
+        EvaluateRequest(scene=scene, target=target, grasps=reply.grasps),
+        timeout_s=timeout_s,
+    )
+    assert isinstance(evaluated, EvaluateReply)
+    return reply, sum(bool(r.held_over_s.get(HOLD_BUCKET)) for r in evaluated.results)
+
+
 def validate_demos(
     client: Client,
     demos: Sequence[DemoSummary],
@@ -113,28 +128,15 @@ def validate_demos(
             tally = tallies[demo.demo_id]
             held = 0
             try:
-                reply = client.request(
-                    "planner",
-                    "grasp",
-                    GraspRequest(
-                        prompt=job.spec.prompt,
-                        primitive=job.spec.primitive,  # type: ignore[arg-type]
-                        observations=views.observations,
-                        num_grasps=num_grasps,
-                        table_z_m=scene.table_height_m,
-                        demo_id=demo.demo_id,
-                    ),
-                    timeout_s=timeout_s,
+                request = GraspRequest(
+                    prompt=job.spec.prompt,
+                    primitive=job.spec.primitive,  # type: ignore[arg-type]
+                    observations=views.observations,
+                    num_grasps=num_grasps,
+                    table_z_m=scene.table_height_m,
+                    demo_id=demo.demo_id,
                 )
-                assert isinstance(reply, GraspReply)
-                evaluated = client.request(
-                    "evaluator",
-                    "evaluate",
-                    EvaluateRequest(scene=scene, target=job.spec.object_name, grasps=reply.grasps),
-                    timeout_s=timeout_s,
-                )
-                assert isinstance(evaluated, EvaluateReply)
-                held = sum(bool(r.held_over_s.get(HOLD_BUCKET)) for r in evaluated.results)
+                _, held = grasp_and_count(client, scene, job.spec.object_name, request, timeout_s)
             except LensdffError:
                 tally.errors += 1
             tally.held += held
@@ -227,20 +229,5 @@ def tally_chart(tallies: dict[str, Tally], path: Path) -> Path:
 
 
 def validation_layouts_arg(text: str) -> tuple[int, ...]:
-    """`--layouts` of `lensdff tune demos`: a count (2: layouts 0, 1) or a list (0,3)."""
-    try:
-        layouts = tuple(int(p) for p in text.split(",")) if "," in text else tuple(range(int(text)))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"--layouts takes a count (2) or a list (0,3), got {text!r}"
-        ) from None
-    if (
-        not layouts
-        or len(set(layouts)) != len(layouts)
-        or not all(0 <= k <= MAX_VALIDATION_LAYOUT for k in layouts)
-    ):
-        raise argparse.ArgumentTypeError(
-            f"--layouts must name validation layouts in 0..{MAX_VALIDATION_LAYOUT}, none "
-            f"twice, got {text!r}"
-        )
-    return layouts
+    """`--layouts` of `lensdff tune demos`: a count (2: layouts 0, 1), a list or a range."""
+    return parse_layouts(text, MAX_VALIDATION_LAYOUT + 1)
