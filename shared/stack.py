@@ -48,8 +48,12 @@ def free_port() -> int:
 
 
 def port_in_use(port: int) -> bool:
-    """Whether something already listens on loopback `port` (another stack's router?)."""
+    """Whether something already listens on loopback `port` (another stack's router?).
+
+    SO_REUSEADDR, as the router's own listener sets it: connections of a router that
+    just stopped linger in TIME_WAIT and must not count as a port in use."""
     with socket.socket() as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             sock.bind(("127.0.0.1", port))
         except OSError:

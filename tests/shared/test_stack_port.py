@@ -21,3 +21,19 @@ def test_a_taken_port_is_refused_before_anything_starts(tmp_path: Path) -> None:
             stack.up(timeout_s=5)
         assert not stack.processes  # no router, no services joined someone else's router
     assert not port_in_use(port)
+
+
+def test_a_port_a_stopped_router_left_in_time_wait_is_free() -> None:
+    """`lensdff stack down` then `stack up` on the same port: the old router's closed
+    connections linger in TIME_WAIT, which does not stop a new router from listening."""
+    with socket.socket() as listener:
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as zenohd's listener
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+        port = listener.getsockname()[1]
+        client = socket.create_connection(("127.0.0.1", port))
+        accepted, _ = listener.accept()
+        accepted.close()  # the listening side closes first: its end enters TIME_WAIT
+        client.recv(1)
+        client.close()
+    assert not port_in_use(port)
