@@ -27,13 +27,14 @@ impedance controller presses past the contact. Its pre-shape is the primitive's 
 shape (c = 0), except for the primitives in `preshape_open_primitives` (tripod and hook):
 there the optimised joints opened `preshape_open_rad` (0.1 rad, not past the open shape),
 so the fingers start where the optimiser put them instead of sweeping in from fully open
-(docs/benchmark.md, "The pre-shape"). Results are ranked by final energy.
+(docs/benchmark.md, "The pre-shape"). Results are ranked by final energy; the service
+plans `initial_per_grasp` times the grasps it is asked for and returns the best of them.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -73,6 +74,10 @@ class PlannerConfig:
     """Optimiser settings; paper defaults where the paper gives them."""
 
     n_init: int = 10  # initial grasps, optimised together (paper)
+    # Ours, not the paper's: the service optimises `initial_per_grasp` initial grasps for
+    # each grasp a request asks for and returns the ones of lowest final energy
+    # (docs/benchmark.md, "More initial grasps"); 1 is the paper's 10 planned, 10 returned.
+    initial_per_grasp: int = 4
     iterations: int = 300  # (paper)
     lr: float = 1e-2  # Adam learning rate (paper)
     lambda_norm: float = 1e-2  # weight of E_norm (paper)
@@ -101,9 +106,15 @@ class PlannerConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.n_init < 1 or self.iterations < 0 or self.hand_points < 1:
+        if (
+            self.n_init < 1
+            or self.initial_per_grasp < 1
+            or self.iterations < 0
+            or self.hand_points < 1
+        ):
             raise BadRequestError(
-                "n_init and hand_points must be at least 1 and iterations at least 0"
+                "n_init, initial_per_grasp and hand_points must be at least 1 and "
+                "iterations at least 0"
             )
         if self.lr <= 0 or self.lambda_norm < 0 or self.translation_scale_m <= 0:
             raise BadRequestError("lr and translation_scale_m must be positive, lambda_norm >= 0")
@@ -477,6 +488,27 @@ def optimize(
         return _run(problem, config, demo_grasp.demo_id)
     finally:
         torch.set_num_threads(threads)
+
+
+def plan_grasps(
+    demo_field: Field,
+    demo_grasp: DemoGrasp,
+    test_field: Field,
+    primitive: str,
+    num_grasps: int,
+    config: PlannerConfig = PlannerConfig(),
+    table_z: float | None = None,
+) -> list[PlannedGrasp]:
+    """What the planner service returns for a request of `num_grasps`: that many times
+    `config.initial_per_grasp` initial grasps optimised together (`optimize`), the
+    `num_grasps` of lowest final energy, lowest first."""
+    if num_grasps < 1:
+        raise BadRequestError(f"num_grasps must be at least 1, got {num_grasps}")
+    n_init = num_grasps * config.initial_per_grasp
+    planned = optimize(
+        demo_field, demo_grasp, test_field, primitive, replace(config, n_init=n_init), table_z
+    )
+    return planned[:num_grasps]
 
 
 def _run(problem: _Problem, config: PlannerConfig, demo_id: str | None) -> list[PlannedGrasp]:

@@ -19,7 +19,13 @@ from collections.abc import Sequence
 from dataclasses import fields, replace
 
 import numpy as np
-from lensdff.planner.optimize import DemoGrasp, PlannedGrasp, PlannerConfig, optimize, sample_only
+from lensdff.planner.optimize import (
+    DemoGrasp,
+    PlannedGrasp,
+    PlannerConfig,
+    plan_grasps,
+    sample_only,
+)
 from lensdff.shared.config import RuntimeSettings
 from lensdff.shared.errors import (
     BadRequestError,
@@ -141,7 +147,7 @@ class PlannerService(Service):
         c = self.config
         return {
             "optimiser": f"adam lr={c.lr:g} x{c.iterations}",
-            "initial_grasps": str(c.n_init),
+            "initial_grasps": f"{c.initial_per_grasp} per returned grasp",
             "collision_penalty": "on" if c.use_collision else "off",
         }
 
@@ -337,14 +343,14 @@ class PlannerService(Service):
             primitive=demo_grasp.primitive,
             demo_id=demo_grasp.demo_id,
         )
-        return optimize(
+        return plan_grasps(
             demo_field,
             demo,
             test_field,
             primitive,
+            num_grasps,
             replace(
                 self.config,
-                n_init=num_grasps,
                 seed=seed,
                 use_collision=self.config.use_collision if collision is None else collision,
             ),

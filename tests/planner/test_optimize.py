@@ -19,6 +19,7 @@ from lensdff.planner.optimize import (
     closing_direction,
     opened_preshape,
     optimize,
+    plan_grasps,
     pushed_target,
     sample_only,
 )
@@ -258,6 +259,20 @@ def test_target_joints_are_pushed_past_contact() -> None:
     assert np.all(target <= JOINT_UPPER_RAD)
 
 
+def test_the_service_returns_the_lowest_energy_grasps_of_more_initial_ones(can) -> None:
+    field, demo = can
+    config = dataclasses.replace(FAST, initial_per_grasp=3)
+    every = optimize(field, demo, field, "cylindrical", dataclasses.replace(config, n_init=9))
+    best = plan_grasps(field, demo, field, "cylindrical", 3, config)
+    assert len(every) == 9 and len(best) == 3
+    assert [g.energy for g in best] == [g.energy for g in every[:3]]
+    assert best[-1].energy <= min(g.energy for g in every[3:])
+    with pytest.raises(BadRequestError, match="num_grasps"):
+        plan_grasps(field, demo, field, "cylindrical", 0, config)
+    with pytest.raises(BadRequestError, match="initial_per_grasp"):
+        PlannerConfig(initial_per_grasp=0)
+
+
 def test_sampler_baseline_returns_unoptimised_grasps(can) -> None:
     field, _ = can
     grasps = sample_only(field, "cylindrical", FAST, table_z=0.0)
@@ -334,9 +349,11 @@ def test_planner_settings_come_from_the_environment_with_errors_naming_the_varia
             "LENSDFF_PLANNER_ITERATIONS": "50",
             "LENSDFF_PLANNER_PRESHAPE_OPEN_PRIMITIVES": " pinch, tripod ,",
             "LENSDFF_PLANNER_PRESHAPE_OPEN_RAD": "inf",
+            "LENSDFF_PLANNER_INITIAL_PER_GRASP": "1",
         }
     )
     assert config.iterations == 50
+    assert config.initial_per_grasp == 1 and PlannerConfig().initial_per_grasp == 4
     assert config.preshape_open_primitives == ("pinch", "tripod")
     assert config.preshape_open_rad_of("pinch") == np.inf
     none = planner_config_from_env({"LENSDFF_PLANNER_PRESHAPE_OPEN_PRIMITIVES": ""})
