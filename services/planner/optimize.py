@@ -28,7 +28,8 @@ shape (c = 0), except for the primitives in `preshape_open_primitives` (tripod a
 there the optimised joints opened `preshape_open_rad` (0.1 rad, not past the open shape),
 so the fingers start where the optimiser put them instead of sweeping in from fully open
 (docs/benchmark.md, "The pre-shape"). Results are ranked by final energy; the service
-plans `initial_per_grasp` times the grasps it is asked for and returns the best of them.
+plans `initial_per_grasp` times the grasps it is asked for and returns the best of them,
+those reaching up from below (`max_approach_rise`) last.
 """
 
 from __future__ import annotations
@@ -78,6 +79,11 @@ class PlannerConfig:
     # each grasp a request asks for and returns the ones of lowest final energy
     # (docs/benchmark.md, "More initial grasps"); 1 is the paper's 10 planned, 10 returned.
     initial_per_grasp: int = 4
+    # Ours, not the paper's: of those, grasps whose palm approach axis (x, toward the
+    # object) rises more than this (its world z component; z is up, the table's normal)
+    # come after the others, each group by energy: a hand reaching up from below holds
+    # less often (docs/benchmark.md, "Approach from below"). inf: by energy alone.
+    max_approach_rise: float = 0.15
     iterations: int = 300  # (paper)
     lr: float = 1e-2  # Adam learning rate (paper)
     lambda_norm: float = 1e-2  # weight of E_norm (paper)
@@ -115,6 +121,11 @@ class PlannerConfig:
             raise BadRequestError(
                 "n_init, initial_per_grasp and hand_points must be at least 1 and "
                 "iterations at least 0"
+            )
+        if not self.max_approach_rise >= -1.0:
+            raise BadRequestError(
+                "max_approach_rise is the z component of a unit vector: at least -1"
+                f" (inf: rank by energy alone), got {self.max_approach_rise}"
             )
         if self.lr <= 0 or self.lambda_norm < 0 or self.translation_scale_m <= 0:
             raise BadRequestError("lr and translation_scale_m must be positive, lambda_norm >= 0")
@@ -227,6 +238,36 @@ def rank_one_energy(
 def dense_energy(demo_features: torch.Tensor, test_features: torch.Tensor) -> torch.Tensor:
     """demo (M, D), test (B, M, D) -> E_feat (B,) = mean_j |f_d,j - f_t,j|^2."""
     return (test_features - demo_features[None]).square().sum(-1).mean(-1)
+
+
+@dataclass(frozen=True)
+class DenseNeighbours:
+    """The D-dimensional features of each hand point's k neighbours, reduced to what
+    E_feat needs between two neighbour searches. With f_t,j = sum_i w_ji f_ji,
+    |f_t,j - f_d,j|^2 = w_j^T G_j w_j - 2 w_j^T c_j + |f_d,j|^2, G_j = F_j F_j^T (k, k),
+    c_j = F_j f_d,j (k,): each iteration then costs O(k^2) per hand point, not O(k D)."""
+
+    gram: torch.Tensor  # (B, M, k, k) float64, neighbour feature inner products
+    cross: torch.Tensor  # (B, M, k) float64, neighbour features . the demo's at that point
+    demo_square: torch.Tensor  # (M,) float64, |f_d,j|^2
+
+    @classmethod
+    def of(cls, neighbour_features: torch.Tensor, demo_features: torch.Tensor) -> DenseNeighbours:
+        """neighbour features (B, M, k, D), demo features (M, D). The products in the
+        features' own precision, the quadratic form of `energy` in float64."""
+        F = neighbour_features
+        return cls(
+            gram=(F @ F.transpose(-1, -2)).double(),
+            cross=(F @ demo_features[None, :, :, None])[..., 0].double(),
+            demo_square=demo_features.double().square().sum(-1),
+        )
+
+    def energy(self, weights: torch.Tensor) -> torch.Tensor:
+        """weights (B, M, k) -> E_feat (B,), equal to `dense_energy` of the weighted sums."""
+        w = weights.double()
+        quadratic = (w[..., None, :] @ self.gram @ w[..., :, None])[..., 0, 0]
+        squared = quadratic - 2.0 * (w * self.cross).sum(-1) + self.demo_square
+        return squared.clamp_min(0.0).mean(-1).to(weights.dtype)
 
 
 def _check_inputs(demo_field: Field, test_field: Field, demo: DemoGrasp, primitive: str) -> None:
@@ -398,6 +439,11 @@ class _Problem:
         if self.rank_one:
             self.neighbour_scalars = self.test.gather_scalars(self.index)
             self.neighbour_planes = neighbour_planes(self.neighbour_points)
+        else:
+            features = self.test.feature_values.index_select(0, self.index.reshape(-1))
+            self.dense = DenseNeighbours.of(
+                features.reshape(*self.index.shape, -1), self.demo_features
+            )
         if self.scene_tree is not None:
             flat = points_world.detach().reshape(-1, 3).numpy()
             _, nearest = self.scene_tree.query(flat, k=1)
@@ -418,10 +464,7 @@ class _Problem:
                 self.demo_scalars, test_scalars, self.demo_direction, self.test_direction
             )
         else:
-            weights = self.test.weights(points, self.neighbour_points)
-            features = self.test.feature_values.index_select(0, self.index.reshape(-1))
-            features = features.reshape(*self.index.shape, -1)
-            e_feat = dense_energy(self.demo_features, (weights[..., None] * features).sum(-2))
+            e_feat = self.dense.energy(self.test.weights(points, self.neighbour_points))
         e_norm = 1.0 - (T_world_palm[:, :3, 0] * self.initial_x).sum(-1)
         energy = e_feat + self.config.lambda_norm * e_norm
         e_collision = torch.zeros_like(e_feat)
@@ -500,15 +543,29 @@ def plan_grasps(
     table_z: float | None = None,
 ) -> list[PlannedGrasp]:
     """What the planner service returns for a request of `num_grasps`: that many times
-    `config.initial_per_grasp` initial grasps optimised together (`optimize`), the
-    `num_grasps` of lowest final energy, lowest first."""
+    `config.initial_per_grasp` initial grasps optimised together (`optimize`), ranked by
+    `approach_ranked`, the first `num_grasps`."""
     if num_grasps < 1:
         raise BadRequestError(f"num_grasps must be at least 1, got {num_grasps}")
     n_init = num_grasps * config.initial_per_grasp
     planned = optimize(
         demo_field, demo_grasp, test_field, primitive, replace(config, n_init=n_init), table_z
     )
-    return planned[:num_grasps]
+    return approach_ranked(planned, config.max_approach_rise)[:num_grasps]
+
+
+def approach_rise(grasp: PlannedGrasp) -> float:
+    """World z (up) component of the palm's approach axis: -1 straight down onto the
+    object, 0 level, +1 reaching straight up from below."""
+    return float(grasp.T_world_palm[2, 0])
+
+
+def approach_ranked(grasps: list[PlannedGrasp], max_rise: float) -> list[PlannedGrasp]:
+    """Energy-ranked `grasps` with those rising more than `max_rise` moved after the
+    others (a stable partition: each group keeps its energy order)."""
+    level = [grasp for grasp in grasps if approach_rise(grasp) <= max_rise]
+    rising = [grasp for grasp in grasps if approach_rise(grasp) > max_rise]
+    return level + rising
 
 
 def _run(problem: _Problem, config: PlannerConfig, demo_id: str | None) -> list[PlannedGrasp]:

@@ -148,6 +148,7 @@ class PlannerService(Service):
         return {
             "optimiser": f"adam lr={c.lr:g} x{c.iterations}",
             "initial_grasps": f"{c.initial_per_grasp} per returned grasp",
+            "approach_rise_ranked_last": f"> {c.max_approach_rise:g}",
             "collision_penalty": "on" if c.use_collision else "off",
         }
 

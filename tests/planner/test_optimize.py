@@ -13,10 +13,15 @@ from lensdff.evaluator.config import TrialProtocol
 from lensdff.evaluator.trials import WorldCache, run_trial
 from lensdff.planner.optimize import (
     DemoGrasp,
+    DenseNeighbours,
     HandPoints,
+    PlannedGrasp,
     PlannerConfig,
     _Problem,
+    approach_ranked,
+    approach_rise,
     closing_direction,
+    dense_energy,
     opened_preshape,
     optimize,
     plan_grasps,
@@ -224,6 +229,22 @@ def test_dense_features_path_agrees_with_the_rank_one_path(can) -> None:
     )
 
 
+def test_the_gram_form_of_the_dense_energy_equals_the_direct_one_with_its_gradient() -> None:
+    generator = torch.Generator().manual_seed(0)
+    B, M, k, dim = 3, 7, 5, 48  # grasps, hand points, neighbours, feature dimension
+    neighbours = torch.randn(B, M, k, dim, generator=generator)  # full rank, not rank-one
+    demo = torch.randn(M, dim, generator=generator)
+    raw = torch.rand(B, M, k, generator=generator)
+    weights = (0.8 * raw / raw.sum(-1, keepdim=True)).requires_grad_(True)  # background 0.2
+    direct = dense_energy(demo, (weights[..., None] * neighbours).sum(-2))
+    (direct_grad,) = torch.autograd.grad(direct.sum(), weights)
+    gram = DenseNeighbours.of(neighbours, demo).energy(weights)
+    (gram_grad,) = torch.autograd.grad(gram.sum(), weights)
+    assert gram.shape == (B,) and gram.dtype == weights.dtype
+    torch.testing.assert_close(gram, direct, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(gram_grad, direct_grad, rtol=1e-4, atol=1e-5)
+
+
 def test_collision_penalty_lifts_hand_points_out_of_the_table(can) -> None:
     field, demo = can
     initial = perturbed(demo, 4, seed=5)
@@ -261,7 +282,7 @@ def test_target_joints_are_pushed_past_contact() -> None:
 
 def test_the_service_returns_the_lowest_energy_grasps_of_more_initial_ones(can) -> None:
     field, demo = can
-    config = dataclasses.replace(FAST, initial_per_grasp=3)
+    config = dataclasses.replace(FAST, initial_per_grasp=3, max_approach_rise=np.inf)
     every = optimize(field, demo, field, "cylindrical", dataclasses.replace(config, n_init=9))
     best = plan_grasps(field, demo, field, "cylindrical", 3, config)
     assert len(every) == 9 and len(best) == 3
@@ -271,6 +292,48 @@ def test_the_service_returns_the_lowest_energy_grasps_of_more_initial_ones(can) 
         plan_grasps(field, demo, field, "cylindrical", 0, config)
     with pytest.raises(BadRequestError, match="initial_per_grasp"):
         PlannerConfig(initial_per_grasp=0)
+
+
+def planned_with_approach(x_world: np.ndarray, energy: float) -> PlannedGrasp:
+    """A planned grasp whose palm x axis (approach) is `x_world`; nothing else matters."""
+    x = x_world / np.linalg.norm(x_world)
+    helper = np.array([0.0, 0.0, 1.0]) if abs(x[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    y = np.cross(helper, x)
+    y /= np.linalg.norm(y)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, np.cross(x, y)], axis=1)
+    zero = np.zeros(15)
+    return PlannedGrasp("pinch", T, zero, zero, zero, np.zeros(1), energy=energy)
+
+
+def test_grasps_reaching_up_from_below_are_ranked_after_the_others() -> None:
+    down, level, up = np.array([0.2, 0, -1.0]), np.array([1.0, 0, 0]), np.array([1.0, 0, 1.0])
+    grasps = [
+        planned_with_approach(up, 0.1),
+        planned_with_approach(level, 0.2),
+        planned_with_approach(up, 0.3),
+        planned_with_approach(down, 0.4),
+    ]
+    assert approach_rise(grasps[0]) == pytest.approx(np.sqrt(0.5))
+    assert approach_rise(grasps[3]) < 0 and approach_rise(grasps[1]) == pytest.approx(0.0)
+    ranked = approach_ranked(grasps, 0.15)
+    assert [g.energy for g in ranked] == [0.2, 0.4, 0.1, 0.3]  # level ones first, each by energy
+    assert approach_ranked(grasps, np.inf) == grasps  # inf: energy order alone
+    with pytest.raises(BadRequestError, match="max_approach_rise"):
+        PlannerConfig(max_approach_rise=-2.0)
+    with pytest.raises(BadRequestError, match="max_approach_rise"):
+        PlannerConfig(max_approach_rise=float("nan"))
+
+
+def test_the_service_returns_rising_grasps_only_when_too_few_others_remain(can) -> None:
+    field, demo = can
+    config = dataclasses.replace(FAST, initial_per_grasp=3, max_approach_rise=0.0)
+    every = optimize(field, demo, field, "cylindrical", dataclasses.replace(config, n_init=9))
+    best = plan_grasps(field, demo, field, "cylindrical", 3, config)
+    level = [g.energy for g in every if approach_rise(g) <= 0.0]
+    rising = [g.energy for g in every if approach_rise(g) > 0.0]
+    assert [g.energy for g in best] == (level + rising)[:3]
+    assert [g.energy for g in best] != [g.energy for g in every[:3]]  # the rule took effect
 
 
 def test_sampler_baseline_returns_unoptimised_grasps(can) -> None:
@@ -350,8 +413,10 @@ def test_planner_settings_come_from_the_environment_with_errors_naming_the_varia
             "LENSDFF_PLANNER_PRESHAPE_OPEN_PRIMITIVES": " pinch, tripod ,",
             "LENSDFF_PLANNER_PRESHAPE_OPEN_RAD": "inf",
             "LENSDFF_PLANNER_INITIAL_PER_GRASP": "1",
+            "LENSDFF_PLANNER_MAX_APPROACH_RISE": "inf",
         }
     )
+    assert config.max_approach_rise == np.inf and PlannerConfig().max_approach_rise == 0.15
     assert config.iterations == 50
     assert config.initial_per_grasp == 1 and PlannerConfig().initial_per_grasp == 4
     assert config.preshape_open_primitives == ("pinch", "tripod")
