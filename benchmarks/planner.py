@@ -5,6 +5,8 @@
 - optimize: `PlannerConfig()` defaults (10 initial grasps x 300 iterations, rank-one
   fields, KD-tree neighbours, FK table) on a 3,000-point test cloud (a can of synthetic
   height-based scalars, D = 384), median wall time of `--repeats` calls after one warm-up.
+- optimize on raw features (the `none` ablation's path): the same can with full-rank
+  D = 384 features (the rank-one ones plus noise), same defaults, median of `--repeats`.
 - dense baseline (as SparseDFF): every cloud point weighted by inverse distance for every
   hand point, full D = 384 features, forward kinematics at every step, same hand points,
   same energy and Adam; timed over `--dense-iterations` iterations and scaled to 300.
@@ -13,8 +15,8 @@
   test scenes (the 12 targets, 10 grasps each), over a live local stack with the
   benchmark's demo set (recorded if missing), judged by the evaluator. `--no-sim` skips it.
 
-The last line is machine-readable: `optimize_s_median=... dense_s_median=...
-speedup_vs_dense=... held3s_optimized=... held3s_sampler=...`.
+The last line is machine-readable: `optimize_s_median=... optimize_raw_s_median=...
+dense_s_median=... speedup_vs_dense=... held3s_optimized=... held3s_sampler=...`.
 """
 
 from __future__ import annotations
@@ -79,6 +81,13 @@ def can_wrap_demo() -> DemoGrasp:
     return DemoGrasp(T, joints, "cylindrical")
 
 
+def raw_feature_field(field: Field, seed: int = 1) -> Field:
+    """`field`'s features made full-rank (N, D): what perception gives before alignment."""
+    rng = np.random.default_rng(seed)
+    features = field.dense_features() + 0.05 * rng.normal(size=(field.num_points, FEATURE_DIM))
+    return Field(field.points, field.normals, features=features.astype(np.float32))
+
+
 def time_optimize(field: Field, demo: DemoGrasp, config: PlannerConfig, repeats: int) -> list:
     optimize(field, demo, field, "cylindrical", config, table_z=0.0)  # warm-up (caches)
     times = []
@@ -136,6 +145,7 @@ def measurements(repeats: int, dense_iterations: int) -> dict[str, float]:
     """The timing figures; a function for the held-3 s figures goes beside this one."""
     field, demo, config = can_field(), can_wrap_demo(), PlannerConfig()
     times = time_optimize(field, demo, config, repeats)
+    raw_times = time_optimize(raw_feature_field(field), demo, config, repeats)
     threads = torch.get_num_threads()
     torch.set_num_threads(config.torch_threads or threads)  # same threads as optimize
     try:
@@ -149,9 +159,15 @@ def measurements(repeats: int, dense_iterations: int) -> dict[str, float]:
         + ", ".join(f"{t:.3f}" for t in times)
         + " s"
     )
+    print(
+        f"optimize (10 x 300, raw D={FEATURE_DIM} features): "
+        + ", ".join(f"{t:.3f}" for t in raw_times)
+        + " s"
+    )
     print(f"dense baseline: {dense_per_iteration * 1e3:.1f} ms/iteration over {dense_iterations}")
     return {
         "optimize_s_median": optimize_s,
+        "optimize_raw_s_median": statistics.median(raw_times),
         "dense_s_median": dense_s,
         "speedup_vs_dense": dense_s / optimize_s,
     }

@@ -10,7 +10,8 @@ initial grasps together as one batch, to minimise
   the candidate's features on the test field, averaged over the hand points. With
   rank-one fields (features a_j u_d and b_j u_t) it is evaluated on scalars only:
   mean_j (a_j^2 |u_d|^2 + b_j^2 |u_t|^2 - 2 a_j b_j <u_d, u_t>); if either field has only
-  raw features, on the D-dimensional features.
+  raw features, on the D-dimensional features, expanded on the k neighbours' inner
+  products once per neighbour search (`DenseNeighbours`).
 - E_norm: 1 - cos of the angle between the palm's x-axis and its initial (normal-based)
   direction: the paper's "normal restriction".
 - E_coll (ours, off by default, `use_collision`): hand points below the table plane and

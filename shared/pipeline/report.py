@@ -138,7 +138,7 @@ def success_chart(result: BenchmarkResult, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     methods = result.methods()
-    fig, ax = plt.subplots(figsize=(7, 3.6), dpi=120)
+    fig, ax = plt.subplots(figsize=(8.6, 3.6), dpi=120)
     width = 0.8 / max(1, len(methods))
     for index, method in enumerate(methods):
         values = [100 * result.fraction(method, b) for b in BUCKETS]
@@ -151,7 +151,7 @@ def success_chart(result: BenchmarkResult, path: Path) -> None:
     ax.set_title(
         f"simulated grasp success, {result.grasps(methods[0]) if methods else 0} grasps per method"
     )
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the bars
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
