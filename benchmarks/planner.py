@@ -1,10 +1,12 @@
-"""Planner benchmark: `optimize` with the defaults against a plain dense implementation.
+"""Planner benchmark: `optimize` on the paper's batch against a plain dense implementation.
 
     .venv/bin/python benchmarks/planner.py [--repeats 5] [--dense-iterations 20]
 
-- optimize: `PlannerConfig()` defaults (10 initial grasps x 300 iterations, rank-one
-  fields, KD-tree neighbours, FK table) on a 3,000-point test cloud (a can of synthetic
-  height-based scalars, D = 384), median wall time of `--repeats` calls after one warm-up.
+- optimize: the paper's batch, 10 initial grasps x 300 iterations (`PAPER_ITERATIONS`;
+  the service's own default is 150 iterations for 8 times the grasps), otherwise the
+  defaults (rank-one fields, KD-tree neighbours, FK table) on a 3,000-point test cloud
+  (a can of synthetic height-based scalars, D = 384), median wall time of `--repeats`
+  calls after one warm-up.
 - optimize on raw features (the `none` ablation's path): the same can with full-rank
   D = 384 features (the rank-one ones plus noise), same defaults, median of `--repeats`.
 - dense baseline (as SparseDFF): every cloud point weighted by inverse distance for every
@@ -41,6 +43,7 @@ from lensdff.shared.hand.grasp import matrix_from_rotation_6d, rotation_6d_from_
 from lensdff.shared.hand.primitives import joints_from_command
 
 FEATURE_DIM = 384
+PAPER_ITERATIONS = 300  # the paper's optimisation length, which the issue's target names
 CLOUD_POINTS = 3000
 
 
@@ -143,7 +146,8 @@ def time_dense(field: Field, demo: DemoGrasp, config: PlannerConfig, iterations:
 
 def measurements(repeats: int, dense_iterations: int) -> dict[str, float]:
     """The timing figures; a function for the held-3 s figures goes beside this one."""
-    field, demo, config = can_field(), can_wrap_demo(), PlannerConfig()
+    field, demo = can_field(), can_wrap_demo()
+    config = PlannerConfig(n_init=10, iterations=PAPER_ITERATIONS)
     times = time_optimize(field, demo, config, repeats)
     raw_times = time_optimize(raw_feature_field(field), demo, config, repeats)
     threads = torch.get_num_threads()
