@@ -158,13 +158,14 @@ def measurements(repeats: int, dense_iterations: int) -> dict[str, float]:
         torch.set_num_threads(threads)
     optimize_s = statistics.median(times)
     dense_s = dense_per_iteration * config.iterations
+    batch = f"{config.n_init} x {config.iterations}"
     print(
-        f"optimize (10 x 300, rank-one, k={config.features.k}): "
+        f"optimize ({batch}, rank-one, k={config.features.k}): "
         + ", ".join(f"{t:.3f}" for t in times)
         + " s"
     )
     print(
-        f"optimize (10 x 300, raw D={FEATURE_DIM} features): "
+        f"optimize ({batch}, raw D={FEATURE_DIM} features): "
         + ", ".join(f"{t:.3f}" for t in raw_times)
         + " s"
     )

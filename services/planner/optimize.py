@@ -565,10 +565,8 @@ def approach_rise(grasp: PlannedGrasp) -> float:
 
 def approach_ranked(grasps: list[PlannedGrasp], max_rise: float) -> list[PlannedGrasp]:
     """Energy-ranked `grasps` with those rising more than `max_rise` moved after the
-    others (a stable partition: each group keeps its energy order)."""
-    level = [grasp for grasp in grasps if approach_rise(grasp) <= max_rise]
-    rising = [grasp for grasp in grasps if approach_rise(grasp) > max_rise]
-    return level + rising
+    others (a stable sort on one flag: each group keeps its energy order)."""
+    return sorted(grasps, key=lambda grasp: approach_rise(grasp) > max_rise)
 
 
 def _run(problem: _Problem, config: PlannerConfig, demo_id: str | None) -> list[PlannedGrasp]:
