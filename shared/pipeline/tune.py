@@ -30,6 +30,7 @@ from lensdff.shared.pipeline.main_job import _stack_for, ensure_demos, usable_de
 from lensdff.shared.pipeline.plan import demo_specs
 from lensdff.shared.pipeline.record import scene_of
 from lensdff.shared.pipeline.validation import (
+    MIN_VALIDATION_GRASPS,
     VALIDATION_LAYOUTS,
     grasp_and_count,
     run_validation,
@@ -127,6 +128,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="demos: validation layouts of the demo scenes, a count, list or range (default 0,1)",
     )
     parser.add_argument(
+        "--min-grasps",
+        type=int,
+        default=MIN_VALIDATION_GRASPS,
+        help="demos: validation grasps each demo gets at least, with layouts beyond"
+        f" --layouts where its primitive has few targets (default {MIN_VALIDATION_GRASPS};"
+        " 0: --layouts only)",
+    )
+    parser.add_argument(
         "--chart",
         type=Path,
         default=Path("lensdff-report/demo-validation.png"),
@@ -149,7 +158,9 @@ def tune_demos(args: argparse.Namespace) -> int:
             for note in ensure_demos(client, full=True, retry_failed=args.retry_demos):
                 print(note, flush=True)
             demos, _ = usable_demos(client)
-            tallies = run_validation(client, demos, args.grasps, args.layouts)
+            tallies = run_validation(
+                client, demos, args.grasps, args.layouts, min_grasps=args.min_grasps
+            )
             if not args.dry_run:
                 store_tallies(client, tallies)
     finally:

@@ -44,6 +44,11 @@ from tqdm import tqdm
 # layouts; they must stay below the test scenes' seeds.
 MAX_VALIDATION_LAYOUT = (TEST_SCENE_SEED - 1 - max(s.seed for s in DEMO_SCENES)) // LAYOUT_SEED_STEP
 VALIDATION_LAYOUTS = (0, 1)  # the demo scenes as recorded, and one other placement
+# Every demo is measured on at least this many grasps: a demo whose primitive has few
+# other specs (hook: 2 targets, 20 grasps a layout) gets layouts beyond the given ones,
+# 2, 3, ..., until it has. At 40 grasps two demos near 50 % differ by +-11 % (one standard
+# error) from noise alone; at 100, +-7 %.
+MIN_VALIDATION_GRASPS = 100
 
 
 @dataclass
@@ -65,19 +70,50 @@ class Job:
     demos: tuple[DemoSummary, ...]
 
 
-def jobs_for(demos: Sequence[DemoSummary], layouts: Sequence[int]) -> list[Job]:
-    """Every (layout, demo spec) with the given demos of its primitive on other objects."""
+def demo_layouts(
+    demo: DemoSummary, layouts: Sequence[int], num_grasps: int, min_grasps: int
+) -> tuple[int, ...]:
+    """The validation layouts of `demo`: `layouts`, then the next ones above the highest
+    until its targets (the specs of its primitive on other objects) give it `min_grasps`
+    grasps of `num_grasps` each, as far as MAX_VALIDATION_LAYOUT allows."""
+    targets = sum(
+        spec.primitive == demo.primitive and spec.object_name != demo.object_name
+        for scene in DEMO_SCENES
+        for spec in scene.demos
+    )
+    per_layout = targets * num_grasps
+    if per_layout == 0:
+        return tuple(layouts)
+    needed = -(-min_grasps // per_layout)  # ceiling
+    more = range(max(layouts) + 1, MAX_VALIDATION_LAYOUT + 1)
+    return tuple(layouts) + tuple(more)[: max(0, needed - len(layouts))]
+
+
+def jobs_for(
+    demos: Sequence[DemoSummary],
+    layouts: Sequence[int],
+    *,
+    num_grasps: int = 10,
+    min_grasps: int = MIN_VALIDATION_GRASPS,
+) -> list[Job]:
+    """Every (layout, demo spec) with the given demos of its primitive on other objects,
+    each demo in its `demo_layouts`."""
     for layout in layouts:
         if not 0 <= layout <= MAX_VALIDATION_LAYOUT:
             raise ValueError(f"validation layout {layout} not in 0..{MAX_VALIDATION_LAYOUT}")
+    if not layouts:
+        raise ValueError("validation needs at least one layout")
+    each = {d.demo_id: demo_layouts(d, layouts, num_grasps, min_grasps) for d in demos}
     jobs = []
-    for layout in layouts:
+    for layout in sorted(set().union(*each.values())):
         for scene in DEMO_SCENES:
             for spec in scene.demos:
                 tried = tuple(
                     d
                     for d in demos
-                    if d.primitive == spec.primitive and d.object_name != spec.object_name
+                    if d.primitive == spec.primitive
+                    and d.object_name != spec.object_name
+                    and layout in each[d.demo_id]
                 )
                 if tried:
                     jobs.append(Job(scene, spec, layout, tried))
@@ -106,14 +142,15 @@ def validate_demos(
     *,
     num_grasps: int = 10,
     layouts: Sequence[int] = VALIDATION_LAYOUTS,
+    min_grasps: int = MIN_VALIDATION_GRASPS,
     timeout_s: float = 300.0,
     progress: Callable[[Tally, int], None] | None = None,
 ) -> dict[str, Tally]:
-    """demo_id -> its tally over the validation targets; `progress(tally, held)` after each
-    request. A failed request (e.g. the object not found in any view) counts its grasps as
-    not held, as the benchmark does."""
+    """demo_id -> its tally over the validation targets (`jobs_for`); `progress(tally,
+    held)` after each request. A failed request (e.g. the object not found in any view)
+    counts its grasps as not held, as the benchmark does."""
     tallies = {d.demo_id: Tally(d) for d in demos}
-    for job in jobs_for(demos, layouts):
+    for job in jobs_for(demos, layouts, num_grasps=num_grasps, min_grasps=min_grasps):
         scene = scene_of(
             client, job.scene.seed + LAYOUT_SEED_STEP * job.layout, list(job.scene.objects)
         )
@@ -148,10 +185,15 @@ def validate_demos(
 
 
 def run_validation(
-    client: Client, demos: list[DemoSummary], num_grasps: int, layouts: tuple[int, ...]
+    client: Client,
+    demos: list[DemoSummary],
+    num_grasps: int,
+    layouts: tuple[int, ...],
+    min_grasps: int = MIN_VALIDATION_GRASPS,
 ) -> dict[str, Tally]:
     """`validate_demos` with a progress bar over the requests."""
-    total = sum(len(job.demos) for job in jobs_for(demos, layouts))
+    jobs = jobs_for(demos, layouts, num_grasps=num_grasps, min_grasps=min_grasps)
+    total = sum(len(job.demos) for job in jobs)
     with tqdm(total=total, desc="validating demos", unit="request") as bar:
 
         def update(tally: Tally, held: int) -> None:
@@ -159,7 +201,12 @@ def run_validation(
             bar.update()
 
         return validate_demos(
-            client, demos, num_grasps=num_grasps, layouts=layouts, progress=update
+            client,
+            demos,
+            num_grasps=num_grasps,
+            layouts=layouts,
+            min_grasps=min_grasps,
+            progress=update,
         )
 
 

@@ -147,10 +147,15 @@ def test_demo_validation_tallies_are_stored_and_listed(client: Client) -> None:
     listed = client.request("distill", "demos/list", m.DemoListRequest(primitive="cylindrical"))
     assert isinstance(listed, m.DemoList)
     demo = next(d for d in listed.demos if d.object_name == DEMO_OBJECT)
-    jobs = jobs_for([demo], layouts=(0,))
+    jobs = jobs_for([demo], layouts=(0,), num_grasps=1, min_grasps=0)
     seen = []
     tallies = validate_demos(
-        client, [demo], num_grasps=1, layouts=(0,), progress=lambda t, held: seen.append(held)
+        client,
+        [demo],
+        num_grasps=1,
+        layouts=(0,),
+        min_grasps=0,
+        progress=lambda t, held: seen.append(held),
     )
     tally = tallies[demo.demo_id]
     assert tally.targets == len(jobs) == len(seen) and tally.grasps == len(jobs)

@@ -33,7 +33,7 @@ def _demo(demo_id: str, object_name: str, primitive: str, grasps: int | None = N
 def test_a_demo_is_tried_on_every_spec_of_its_primitive_but_its_own_object():
     mug = _demo("mug-hook", "mug", "hook")
     pitcher = _demo("pitcher-hook", "pitcher", "hook")
-    jobs = jobs_for([mug, pitcher], layouts=(0, 2))
+    jobs = jobs_for([mug, pitcher], layouts=(0, 2), min_grasps=0)
     hook_specs = [(s, spec) for s, spec in demo_specs() if spec.primitive == "hook"]
     assert len(jobs) == 2 * len(hook_specs)
     for job in jobs:
@@ -45,6 +45,26 @@ def test_a_demo_is_tried_on_every_spec_of_its_primitive_but_its_own_object():
     )
     with pytest.raises(ValueError, match="validation layout"):
         jobs_for([mug], layouts=(MAX_VALIDATION_LAYOUT + 1,))
+
+
+def test_a_demo_with_few_targets_gets_more_layouts_until_it_has_the_minimum_grasps():
+    from lensdff.shared.pipeline.validation import demo_layouts
+
+    mug_hook = _demo("mug-hook", "mug", "hook")  # 2 other hook specs: 20 grasps a layout
+    water_pinch = _demo("water-bottle-pinch", "water bottle", "pinch")  # 8: 80 a layout
+    assert demo_layouts(mug_hook, (0, 1), num_grasps=10, min_grasps=100) == (0, 1, 2, 3, 4)
+    assert demo_layouts(mug_hook, (0, 3), num_grasps=10, min_grasps=60) == (0, 3, 4)
+    assert demo_layouts(water_pinch, (0, 1), num_grasps=10, min_grasps=100) == (0, 1)
+    assert demo_layouts(mug_hook, (0,), num_grasps=10, min_grasps=10**6)[-1] == (
+        MAX_VALIDATION_LAYOUT
+    )
+    jobs = jobs_for([mug_hook, water_pinch], layouts=(0, 1), num_grasps=10, min_grasps=100)
+    grasps = {
+        demo.demo_id: 10 * sum(demo in job.demos for job in jobs)
+        for demo in (mug_hook, water_pinch)
+    }
+    assert grasps == {"mug-hook": 100, "water-bottle-pinch": 160}
+    assert {job.layout for job in jobs if water_pinch in job.demos} == {0, 1}
 
 
 def test_validation_layouts_stay_below_the_test_scene_seeds():
