@@ -70,17 +70,18 @@ class Job:
     demos: tuple[DemoSummary, ...]
 
 
+def is_target_of(spec: DemoSpec, demo: DemoSummary) -> bool:
+    """Whether `spec` validates `demo`: a spec of its primitive on another object."""
+    return spec.primitive == demo.primitive and spec.object_name != demo.object_name
+
+
 def demo_layouts(
     demo: DemoSummary, layouts: Sequence[int], num_grasps: int, min_grasps: int
 ) -> tuple[int, ...]:
     """The validation layouts of `demo`: `layouts`, then the next ones above the highest
-    until its targets (the specs of its primitive on other objects) give it `min_grasps`
-    grasps of `num_grasps` each, as far as MAX_VALIDATION_LAYOUT allows."""
-    targets = sum(
-        spec.primitive == demo.primitive and spec.object_name != demo.object_name
-        for scene in DEMO_SCENES
-        for spec in scene.demos
-    )
+    until its targets (`is_target_of`) give it `min_grasps` grasps of `num_grasps` each,
+    as far as MAX_VALIDATION_LAYOUT allows."""
+    targets = sum(is_target_of(spec, demo) for scene in DEMO_SCENES for spec in scene.demos)
     per_layout = targets * num_grasps
     if per_layout == 0:
         return tuple(layouts)
@@ -98,22 +99,18 @@ def jobs_for(
 ) -> list[Job]:
     """Every (layout, demo spec) with the given demos of its primitive on other objects,
     each demo in its `demo_layouts`."""
+    if not layouts:
+        raise ValueError("validation needs at least one layout")
     for layout in layouts:
         if not 0 <= layout <= MAX_VALIDATION_LAYOUT:
             raise ValueError(f"validation layout {layout} not in 0..{MAX_VALIDATION_LAYOUT}")
-    if not layouts:
-        raise ValueError("validation needs at least one layout")
     each = {d.demo_id: demo_layouts(d, layouts, num_grasps, min_grasps) for d in demos}
     jobs = []
     for layout in sorted(set().union(*each.values())):
         for scene in DEMO_SCENES:
             for spec in scene.demos:
                 tried = tuple(
-                    d
-                    for d in demos
-                    if d.primitive == spec.primitive
-                    and d.object_name != spec.object_name
-                    and layout in each[d.demo_id]
+                    d for d in demos if is_target_of(spec, d) and layout in each[d.demo_id]
                 )
                 if tried:
                     jobs.append(Job(scene, spec, layout, tried))
