@@ -154,7 +154,7 @@ assert not DEMO_OBJECTS & TEST_OBJECTS, "demo and test objects must be disjoint"
 # its primitive in DEMO_SCENES' order is.
 QUICK_DEMOS: tuple[DemoSpec, ...] = (
     DemoSpec("water bottle", "cylindrical", "a water bottle"),
-    DemoSpec("mug", "hook", "the handle of a mug"),
+    DemoSpec("pitcher", "hook", "the handle of a pitcher"),
     DemoSpec("water bottle", "pinch", "a water bottle"),
     DemoSpec("water bottle", "tripod", "a water bottle"),
     DemoSpec("pitcher", "lumbrical", "a pitcher"),

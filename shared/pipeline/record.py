@@ -6,6 +6,14 @@ holds for 3 s without pre-grasp penetration, and store the most robust of them i
 (`demos/add`): each candidate is run again moved by a few millimetres and tilted by a few
 degrees (`RecordSettings.robust_trials`), and the one that holds most often wins, as a
 teleoperator would show a firm grasp rather than one that barely holds.
+
+Where to search: on the perceived demo cloud, unless the prompt names a part of the object
+("the handle of a mug", a part caption of the object library). Then the grasps are
+sampled on that part's surface, from the object's model at its pose in the scene, as a
+teleoperator asked for the handle grasps the handle: sampled on the whole cloud, a
+handle-prompted demo almost never touches the handle (docs/benchmark.md, "Demos of a
+named part"). Only the expert's search uses the model; the demo's views and clouds are
+perceived as a user's would be.
 """
 
 from __future__ import annotations
@@ -37,6 +45,8 @@ from lensdff.shared.messages import (
     SceneReply,
     SceneRequest,
 )
+from lensdff.shared.sim.objects.library import ObjectLibrary, default_library
+from lensdff.shared.sim.scene import scene_object
 from scipy.spatial.transform import Rotation
 
 log = logging.getLogger(__name__)
@@ -59,6 +69,7 @@ class RecordSettings:
     robust_candidates: int = 4  # at most this many held grasps of a round are compared
     robust_shift_m: float = 0.005
     robust_tilt_rad: float = 0.05
+    part_points: int = 1500  # surface points sampled on a prompted part
 
 
 class NoHoldingGraspError(NotFoundError):
@@ -149,6 +160,56 @@ def _fused_points(clouds: list[ObjectCloud]) -> tuple[np.ndarray, np.ndarray]:
     return points, normals
 
 
+def _normalised_prompt(text: str) -> str:
+    return " ".join(text.lower().replace(".", " ").split())
+
+
+def named_part_surface(
+    scene: Scene,
+    object_name: str,
+    prompt: str,
+    count: int = RecordSettings.part_points,
+    *,
+    seed: int = 0,
+    library: ObjectLibrary | None = None,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Where the simulated expert grasps when `prompt` is the caption of one of the
+    object's parts ("the handle of a mug"): about `count` points_world (P, 3) float32 on
+    that part's outer surface in the scene, with outward unit normals_world (P, 3)
+    float32; None when the prompt names no part. Points inside another convex piece of
+    the object (where handle and body meet) are left out."""
+    library = library or default_library()
+    item = scene_object(scene, object_name, library)
+    model = library.build(item.category, item.seed)
+    wanted = _normalised_prompt(prompt)
+    part = next((p for p in model.parts if _normalised_prompt(p.caption) == wanted), None)
+    if part is None:
+        return None
+    rng = np.random.default_rng(seed)
+    areas = np.array([piece.area for piece in part.pieces])
+    counts = rng.multinomial(count, areas / areas.sum())
+    points, normals = [], []
+    for piece, n in zip(part.pieces, counts, strict=True):
+        faces = rng.choice(len(piece.faces), size=n, p=piece.area_faces / piece.area)
+        a, b, c = np.moveaxis(piece.triangles[faces], 1, 0)  # each (n, 3): the corners
+        u, v = rng.uniform(size=(2, n, 1))
+        flip = (u + v) > 1.0  # fold the far half of the unit square back into the triangle
+        u, v = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - v, v)
+        points.append(a + u * (b - a) + v * (c - a))
+        normals.append(piece.face_normals[faces])
+    points_object, normals_object = np.concatenate(points), np.concatenate(normals)
+    outside = np.ones(len(points_object), dtype=bool)
+    for _, piece in model.pieces():
+        # Convex piece: a point is inside iff it lies behind every face plane (by a hair).
+        offsets = points_object[:, None, :] - piece.triangles[None, :, 0]  # (P, F, 3)
+        depth = np.einsum("pfk,fk->pf", offsets, piece.face_normals)
+        outside &= ~np.all(depth < -1e-4, axis=1)
+    T = np.asarray(item.T_world_object, dtype=np.float64)
+    points_world = points_object[outside] @ T[:3, :3].T + T[:3, 3]
+    normals_world = normals_object[outside] @ T[:3, :3].T
+    return points_world.astype(np.float32), normals_world.astype(np.float32)
+
+
 def record_demo(
     client: Client,
     scene: Scene,
@@ -166,6 +227,10 @@ def record_demo(
     )
     clouds = [p.cloud for p in perceived]
     points, normals = _fused_points(clouds)
+    part = named_part_surface(scene, object_name, prompt, settings.part_points, seed=seed)
+    if part is not None:
+        points, normals = part
+        log.info("%s/%s: grasps searched on the part %r names", object_name, primitive, prompt)
     table_z = float(scene.table_height_m)
     for round_index in range(settings.max_rounds):
         sampled = client.request(
