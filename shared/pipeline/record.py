@@ -45,7 +45,7 @@ from lensdff.shared.messages import (
     SceneReply,
     SceneRequest,
 )
-from lensdff.shared.sim.objects.library import ObjectLibrary, default_library
+from lensdff.shared.sim.objects.library import ObjectLibrary, default_library, normalise_name
 from lensdff.shared.sim.scene import scene_object
 from scipy.spatial.transform import Rotation
 
@@ -160,10 +160,6 @@ def _fused_points(clouds: list[ObjectCloud]) -> tuple[np.ndarray, np.ndarray]:
     return points, normals
 
 
-def _normalised_prompt(text: str) -> str:
-    return " ".join(text.lower().replace(".", " ").split())
-
-
 def named_part_surface(
     scene: Scene,
     object_name: str,
@@ -181,8 +177,8 @@ def named_part_surface(
     library = library or default_library()
     item = scene_object(scene, object_name, library)
     model = library.build(item.category, item.seed)
-    wanted = _normalised_prompt(prompt)
-    part = next((p for p in model.parts if _normalised_prompt(p.caption) == wanted), None)
+    wanted = normalise_name(prompt.strip().rstrip("."))
+    part = next((p for p in model.parts if normalise_name(p.caption) == wanted), None)
     if part is None:
         return None
     rng = np.random.default_rng(seed)
