@@ -465,7 +465,7 @@ class GraspRequest(Message):
     exclude_objects: list[ObjectName] = Field(default_factory=list, max_length=64)
     # Ablations: perceive every view and fuse them (multi-view test) instead of the first
     # view that shows the object; the table/scene collision penalty on or off (None: the
-    # planner's setting).
+    # planner's setting, on by default).
     fuse_views: bool = False
     collision: bool | None = None
     # Single-view demo ablation: the demo's k-th recorded view only (see FieldRequest).

@@ -20,8 +20,8 @@ class TrialProtocol:
     gravity_m_s2: float = 9.81
     # Closing: position control from the pre-shape to the target joints.
     close_duration_s: float = 1.0
-    joint_max_velocity_rad_s: float = 2.0
-    joint_position_gain: float = 0.3
+    # The joint targets ramp from the pre-shape to the target over this part of it.
+    close_ramp_fraction: float = 0.8
     joint_force_scale: float = 1.0  # times the hand's per-joint effort limits
     # Gravity comes on once the target has this many hand contacts (or closing ends).
     contact_threshold: int = 3

@@ -237,7 +237,7 @@ def close_fingers(
     goal = np.asarray(grasp.joints_target_rad)
     contacts = 0
     for step in range(close_steps):
-        alpha = min(1.0, (step + 1) / (0.8 * close_steps))
+        alpha = min(1.0, (step + 1) / (protocol.close_ramp_fraction * close_steps))
         drive_joints(hand, pre + alpha * (goal - pre), protocol.joint_force_scale)
         pybullet.stepSimulation(physicsClientId=client_id)
         contacts = len(_contact_links(hand, target_body))

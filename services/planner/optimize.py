@@ -14,9 +14,12 @@ initial grasps together as one batch, to minimise
   products once per neighbour search (`DenseNeighbours`).
 - E_norm: 1 - cos of the angle between the palm's x-axis and its initial (normal-based)
   direction: the paper's "normal restriction".
-- E_coll (ours, off by default, `use_collision`): hand points below the table plane and
-  within `collision_margin_m` of other scene points, squared depth in units of
-  `collision_scale_m`, averaged over the hand points.
+- E_coll (ours, on by default, `use_collision`): points of the whole hand (back of the
+  palm included) below the table plane, both as optimised and in the pre-shape the
+  grasp will start from, and feature points within `collision_margin_m` of other scene
+  points; squared depth in units of `collision_scale_m`, averaged over the points. With
+  it on, grasps whose pre-shape still reaches below the table by more than
+  `clearance_tolerance_m` are ranked after the others (`clearance_ranked`).
 
 Adam on all parameters; after each step the command is projected back into [0, 1] (so the
 joints stay within the primitive's range, itself within the hand's limits). Neighbours
@@ -102,10 +105,17 @@ class PlannerConfig:
     fk_table_steps: int | None = 256  # finger points from an FK table (None: FK each step)
     features: FeatureConfig = field(default_factory=FeatureConfig)  # k, refresh_every, ...
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
-    use_collision: bool = False  # table / scene-point penalty (ours, not the paper's)
+    # Ours, not the paper's: the table / scene-point penalty and the clearance ranking. On:
+    # without it most planned hands start inside the table (pre-grasp penetration in 69 %
+    # of the grasps on layouts 38-41); the paper's protocol, which has no table, does not
+    # see it (docs/benchmark.md, "Grasps a robot could execute").
+    use_collision: bool = True
     collision_weight: float = 1.0
     collision_margin_m: float = 0.01  # hand points closer than this to scene points
     collision_scale_m: float = 0.01  # depth unit of E_coll
+    # With the penalty on: a pre-shape hand point this far below the table ranks the
+    # grasp after the clear ones (the evaluator flags 5 mm as pre-grasp penetration).
+    clearance_tolerance_m: float = 0.005
     contact_push_rad: float = 0.3  # target joints past the optimised ones (impedance)
     # Pre-shape (docs/benchmark.md, "The pre-shape"): for these primitives the optimised
     # joints opened `preshape_open_rad` against their closing direction, never past the
@@ -418,6 +428,17 @@ class _Problem:
             torch.as_tensor(initial.command, dtype=torch.float32).clone().requires_grad_(True)
         )
         self.table_z = table_z
+        self.clear_hand: HandPoints | None = None
+        if config.use_collision:
+            # The table penalty reads the whole hand, not only the feature points.
+            self.clear_hand = HandPoints(replace(config, inner_side_only=False), primitive)
+            self.preshape_open_rad = config.preshape_open_rad_of(primitive)
+            self.closing = torch.as_tensor(closing_direction(primitive), dtype=torch.float32)
+            mapping = primitive_mapping(primitive)
+            self.open_joints = torch.as_tensor(mapping.open_joints, dtype=torch.float32)
+            if not np.isfinite(self.preshape_open_rad):  # the pre-shape is the open shape
+                with torch.no_grad():
+                    self.open_fingers_base = self.clear_hand._fingers_fk(self.open_joints[None])
         self.scene_tree = None
         if scene_points is not None and len(scene_points) > 0:
             self.scene_points_t = torch.as_tensor(np.asarray(scene_points, dtype=np.float32))
@@ -447,11 +468,6 @@ class _Problem:
             self.dense = DenseNeighbours.of(
                 features.reshape(*self.index.shape, -1), self.demo_features
             )
-        if self.scene_tree is not None:
-            flat = points_world.detach().reshape(-1, 3).numpy()
-            _, nearest = self.scene_tree.query(flat, k=1)
-            self.scene_nearest = self.scene_points_t[torch.from_numpy(np.asarray(nearest))]
-            self.scene_nearest = self.scene_nearest.reshape(points_world.shape)
 
     def energies(self, refresh: bool) -> dict[str, torch.Tensor]:
         """Per-grasp energies (B,) each: e_feat, e_norm, e_collision, energy."""
@@ -472,19 +488,62 @@ class _Problem:
         energy = e_feat + self.config.lambda_norm * e_norm
         e_collision = torch.zeros_like(e_feat)
         if self.config.use_collision:
-            e_collision = self.collision(points)
+            e_collision = self.collision(joints, T_world_palm, refresh)
             energy = energy + self.config.collision_weight * e_collision
         return {"energy": energy, "e_feat": e_feat, "e_norm": e_norm, "e_collision": e_collision}
 
-    def collision(self, points_world: torch.Tensor) -> torch.Tensor:
-        """(B, M, 3) hand points -> (B,) mean squared depth (units of collision_scale_m)."""
-        depth = torch.zeros(points_world.shape[:-1])
+    def collision(
+        self, joints: torch.Tensor, T_world_palm: torch.Tensor, refresh: bool = True
+    ) -> torch.Tensor:
+        """joints (B, 15), T_world_palm (B, 4, 4) -> (B,) mean squared depth (units of
+        collision_scale_m) of the whole hand, as optimised and in its pre-shape: below
+        the table, and within `collision_margin_m` of other scene points (nearest ones
+        searched again when `refresh`)."""
+        assert self.clear_hand is not None
+        hand = torch.cat(
+            [
+                self.clear_hand.world(self.command, joints, T_world_palm),
+                self.preshape_points(joints, T_world_palm),
+            ],
+            dim=1,
+        )  # (B, 2 M', 3)
+        depth = torch.zeros(hand.shape[:-1])
         if self.table_z is not None:
-            depth = depth + torch.relu(self.table_z - points_world[..., 2])
+            depth = depth + torch.relu(self.table_z - hand[..., 2])
         if self.scene_tree is not None:
-            distance = (points_world - self.scene_nearest).norm(dim=-1)
+            if refresh or getattr(self, "scene_nearest", None) is None:
+                flat = hand.detach().reshape(-1, 3)
+                # Only neighbours that can come within the margin before the next search
+                # matter; the bounded search skips the rest (found = index < S).
+                _, nearest = self.scene_tree.query(
+                    flat.numpy(), k=1, distance_upper_bound=4.0 * self.config.collision_margin_m
+                )
+                index = torch.from_numpy(np.asarray(nearest))
+                found = (index < len(self.scene_points_t))[:, None]
+                far = flat + 1.0  # a stand-in 1.7 m away: no penalty
+                near = self.scene_points_t[index.clamp(max=len(self.scene_points_t) - 1)]
+                self.scene_nearest = torch.where(found, near, far).reshape(hand.shape)
+            distance = (hand - self.scene_nearest).norm(dim=-1)
             depth = depth + torch.relu(self.config.collision_margin_m - distance)
         return (depth / self.config.collision_scale_m).square().mean(-1)
+
+    def preshape_points(self, joints: torch.Tensor, T_world_palm: torch.Tensor) -> torch.Tensor:
+        """(B, 15), (B, 4, 4) -> the whole hand (B, M', 3) in world at the pre-shape the
+        grasp will start from (`opened_preshape` of these joints)."""
+        assert self.clear_hand is not None
+        if not np.isfinite(self.preshape_open_rad):
+            fingers = self.open_fingers_base.expand(len(joints), -1, -1)
+        else:
+            opened = joints - self.preshape_open_rad * self.closing
+            pre = torch.where(
+                self.closing > 0,
+                torch.maximum(opened, self.open_joints),
+                torch.where(
+                    self.closing < 0, torch.minimum(opened, self.open_joints), self.open_joints
+                ),
+            )
+            fingers = self.clear_hand._fingers_fk(pre)
+        return self.clear_hand._to_world(fingers, T_world_palm)
 
     def project(self) -> None:
         with torch.no_grad():
@@ -544,17 +603,51 @@ def plan_grasps(
     num_grasps: int,
     config: PlannerConfig = PlannerConfig(),
     table_z: float | None = None,
+    scene_points: np.ndarray | None = None,
 ) -> list[PlannedGrasp]:
     """What the planner service returns for a request of `num_grasps`: that many times
     `config.initial_per_grasp` initial grasps optimised together (`optimize`), ranked by
-    `approach_ranked`, the first `num_grasps`."""
+    `approach_ranked` (and, with the collision penalty on, `clearance_ranked`), the first
+    `num_grasps`. scene_points: (S, 3) world points of other objects, for the penalty."""
     if num_grasps < 1:
         raise BadRequestError(f"num_grasps must be at least 1, got {num_grasps}")
     n_init = num_grasps * config.initial_per_grasp
     planned = optimize(
-        demo_field, demo_grasp, test_field, primitive, replace(config, n_init=n_init), table_z
+        demo_field,
+        demo_grasp,
+        test_field,
+        primitive,
+        replace(config, n_init=n_init),
+        table_z,
+        scene_points=scene_points,
     )
-    return approach_ranked(planned, config.max_approach_rise)[:num_grasps]
+    ranked = approach_ranked(planned, config.max_approach_rise)
+    if config.use_collision and table_z is not None:
+        ranked = clearance_ranked(ranked, table_z, config.clearance_tolerance_m)
+    return ranked[:num_grasps]
+
+
+def preshape_depth_below(grasps: list[PlannedGrasp], table_z: float) -> np.ndarray:
+    """(n,) how far (m, >= 0) each grasp's pre-shape hand reaches below the table plane
+    `table_z` (world z up): the deepest of its whole-hand surface points."""
+    if not grasps:
+        return np.zeros(0)
+    model = hand_model(PlannerConfig.hand_points)
+    with torch.no_grad():
+        points = model.surface_points_world(
+            torch.as_tensor(np.stack([g.joints_pre for g in grasps]), dtype=torch.float32),
+            torch.as_tensor(np.stack([g.T_world_palm for g in grasps]), dtype=torch.float32),
+        )
+    return np.maximum(0.0, table_z - points[..., 2].min(dim=1).values.numpy().astype(np.float64))
+
+
+def clearance_ranked(
+    grasps: list[PlannedGrasp], table_z: float, tolerance_m: float
+) -> list[PlannedGrasp]:
+    """`grasps` with those whose pre-shape reaches more than `tolerance_m` below the table
+    moved after the others (a stable sort: each group keeps its order)."""
+    deep = preshape_depth_below(grasps, table_z) > tolerance_m
+    return [grasps[i] for i in np.argsort(deep, kind="stable")]
 
 
 def approach_rise(grasp: PlannedGrasp) -> float:

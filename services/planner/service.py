@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from dataclasses import fields, replace
 
 import numpy as np
+from lensdff.planner.obstacles import obstacle_points
 from lensdff.planner.optimize import (
     DemoGrasp,
     PlannedGrasp,
@@ -230,6 +231,14 @@ class PlannerService(Service):
         timings.update({f"distill_{k}": v for k, v in field.timings_s.items()})
         timings["alignment"] = field.timings_s.get("align", 0.0)
         t0 = time.perf_counter()
+        collision = self.config.use_collision if request.collision is None else request.collision
+        obstacles = None
+        if collision:
+            # The rest of the view the target was found in: neighbours to keep clear of.
+            obstacles = obstacle_points(
+                request.observations[view_index], perceived.cloud.points_world, request.table_z_m
+            )
+            timings["obstacles"] = time.perf_counter() - t0
         ranked = self._optimize(
             field_of(field.demo_field, "demo field"),
             field.demo_grasp,
@@ -238,7 +247,8 @@ class PlannerService(Service):
             request.num_grasps,
             request.seed,
             request.table_z_m,
-            request.collision,
+            collision,
+            obstacles,
         )
         timings["optimisation"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - started
@@ -328,6 +338,7 @@ class PlannerService(Service):
         seed,
         table_z,
         collision=None,
+        scene_points=None,
     ):
         if demo_field.dim != test_field.dim:
             raise BadRequestError(
@@ -356,6 +367,7 @@ class PlannerService(Service):
                 use_collision=self.config.use_collision if collision is None else collision,
             ),
             table_z=table_z,
+            scene_points=scene_points,
         )
 
 

@@ -37,12 +37,13 @@ from lensdff.shared.pipeline.record import scene_of
 METHODS: tuple[str, ...] = ("sampler", "none", "enhance", "lensdff")
 # Beyond the alignment ablations: multi-view test clouds (every test view that shows the
 # target, fused), single-view demos (the points of the demo's first view only), the
-# planner's collision penalty (hand below the table plane) and the paper's demo retrieval
-# (grasp feature against the test prompt) instead of distill's validated one.
+# planner without its collision penalty (the hand below the table plane or near the other
+# objects the view shows; on by default) and the paper's demo retrieval (grasp feature
+# against the test prompt) instead of distill's validated one.
 ABLATIONS: tuple[str, ...] = (
     "lensdff_multiview",
     "lensdff_single_view_demo",
-    "lensdff_collision",
+    "lensdff_no_collision",
     "lensdff_language_retrieval",
 )
 ALL_METHODS: tuple[str, ...] = METHODS + ABLATIONS
@@ -59,6 +60,12 @@ class TargetOutcome:
     prompt: str
     held_s: list[float] = field(default_factory=list)  # one per evaluated grasp
     held_over: dict[str, int] = field(default_factory=dict)  # bucket -> grasps held longer
+    # One per evaluated grasp: the pre-grasp hand inside the table or another object
+    # (the evaluator's `pregrasp_penetration`; the paper's protocol does not check it).
+    penetrating: list[bool] = field(default_factory=list)
+    # Grasps held > 3 s whose pre-grasp hand was clear of the table and the other objects:
+    # the ones a robot could execute as planned.
+    held_clear: int = 0
     view_index: int | None = None
     demo_id: str | None = None
     similarity: float | None = None
@@ -89,6 +96,17 @@ class BenchmarkResult:
         held = sum(o.held_over.get(bucket, 0) for o in self._of(method))
         return held / total if total else 0.0
 
+    def fraction_clear(self, method: str) -> float:
+        """Held > 3 s with the pre-grasp hand clear of the table and the other objects,
+        over all grasps asked for."""
+        total = len(self._of(method)) * self.num_grasps
+        return sum(o.held_clear for o in self._of(method)) / total if total else 0.0
+
+    def fraction_penetrating(self, method: str) -> float:
+        """Evaluated grasps whose pre-grasp hand was inside the table or another object."""
+        flags = [flag for o in self._of(method) for flag in o.penetrating]
+        return sum(flags) / len(flags) if flags else 0.0
+
     def fraction_by_layout(self, method: str, bucket: str) -> list[float]:
         values = []
         for layout in self.layouts:
@@ -118,6 +136,8 @@ class BenchmarkResult:
                 method: {
                     **{f"held_over_{b}s": self.fraction(method, b) for b in BUCKETS},
                     "by_layout_held_over_3s": self.fraction_by_layout(method, "3"),
+                    "held_over_3s_clear": self.fraction_clear(method),
+                    "pregrasp_penetration": self.fraction_penetrating(method),
                     "stage_medians_s": self.stage_medians(method),
                 }
                 for method in self.methods()
@@ -201,7 +221,7 @@ def run_target(
                 table_z_m=scene.table_height_m,
                 sampler_only=method == "sampler",
                 fuse_views=method == "lensdff_multiview",
-                collision=True if method == "lensdff_collision" else None,
+                collision=False if method == "lensdff_no_collision" else None,
                 demo_view=0 if method == "lensdff_single_view_demo" else None,
                 retrieval="language" if method == "lensdff_language_retrieval" else None,
             ),
@@ -238,6 +258,10 @@ def run_target(
     outcome.held_over = {
         b: sum(bool(r.held_over_s.get(b)) for r in evaluated.results) for b in BUCKETS
     }
+    outcome.penetrating = [r.pregrasp_penetration for r in evaluated.results]
+    outcome.held_clear = sum(
+        bool(r.held_over_s.get("3")) and not r.pregrasp_penetration for r in evaluated.results
+    )
     return outcome
 
 

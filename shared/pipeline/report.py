@@ -29,15 +29,16 @@ PAPER_ROWS: tuple[tuple[str, str, tuple[float | None, ...]], ...] = (
     ("enhance", "+ language enhancement", (34.2, None, None, None)),
     (
         "lensdff",
-        "LensDFF (+ test-time alignment; multi-view demo, single-view test; validated retrieval)",
+        "LensDFF (+ test-time alignment; multi-view demo, single-view test; validated retrieval; "
+        "collision penalty)",
         (40.8, 40.8, 41.7, 85.0),
     ),
     ("lensdff_single_view_demo", "single-view demo + single-view test", (30.0, None, None, None)),
     ("lensdff_multiview", "multi-view demo + multi-view test", (22.5, None, None, None)),
     (
-        "lensdff_collision",
-        "LensDFF + collision penalty (not in the paper)",
-        (None, None, None, None),
+        "lensdff_no_collision",
+        "LensDFF without the collision penalty (as in the paper)",
+        (40.8, 40.8, 41.7, 85.0),
     ),
     (
         "lensdff_language_retrieval",
@@ -83,9 +84,13 @@ def machine_description() -> str:
 
 
 def success_table(result: BenchmarkResult) -> str:
+    """Success per method; the last two columns: held > 3 s with the pre-grasp hand clear
+    of the table and the other objects, and the grasps whose pre-grasp hand was not."""
     lines = [
-        "| method | " + " | ".join(f"held > {b} s" for b in BUCKETS) + " | grasps |",
-        "|---|" + "---|" * (len(BUCKETS) + 1),
+        "| method | "
+        + " | ".join(f"held > {b} s" for b in BUCKETS)
+        + " | held > 3 s, clear | pre-grasp penetration | grasps |",
+        "|---|" + "---|" * (len(BUCKETS) + 3),
     ]
     for method in result.methods():
         cells = []
@@ -95,6 +100,8 @@ def success_table(result: BenchmarkResult) -> str:
             if len(by_layout) > 1:
                 cell += f" ± {100 * statistics.stdev(by_layout):.1f}"
             cells.append(cell)
+        cells.append(f"{100 * result.fraction_clear(method):.1f} %")
+        cells.append(f"{100 * result.fraction_penetrating(method):.1f} %")
         count = sum(1 for o in result.outcomes if o.method == method) * result.num_grasps
         lines.append(f"| {method} | " + " | ".join(cells) + f" | {count} |")
     return "\n".join(lines)
@@ -221,10 +228,18 @@ def findings(result: BenchmarkResult) -> list[str]:
             + " %): "
             + ("ordered as in the paper." if ordered else "NOT strictly ordered as in the paper.")
         )
+    clear = {m: result.fraction_clear(m) for m in result.methods()}
+    if "lensdff" in clear:
+        lines.append(
+            "Held > 3 s with the pre-grasp hand clear of the table and the other objects "
+            "(what a robot could execute as planned; the paper's protocol does not check it): "
+            + ", ".join(f"{m} {100 * clear[m]:.1f} %" for m in result.methods())
+            + "."
+        )
     for extra in (
         "lensdff_multiview",
         "lensdff_single_view_demo",
-        "lensdff_collision",
+        "lensdff_no_collision",
         "lensdff_language_retrieval",
     ):
         if extra in held and "lensdff" in held:

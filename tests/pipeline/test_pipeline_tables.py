@@ -51,6 +51,24 @@ def test_fractions_count_failed_requests_as_misses() -> None:
     assert line.endswith("grasps=8")
 
 
+def test_held_clear_counts_only_grasps_whose_pre_grasp_hand_was_clear(tmp_path: Path) -> None:
+    # Two of four held; one of those two started inside the table.
+    first = _outcome("lensdff", 0, [3.0, 3.0, 0.5, 0.0])
+    first.penetrating = [True, False, True, False]
+    first.held_clear = 1
+    failed = _outcome("lensdff", 0, [], error="not_found: no view")
+    result = BenchmarkResult(outcomes=[first, failed], layouts=[0], num_grasps=4, wall_s=1.0)
+    assert result.fraction_clear("lensdff") == pytest.approx(1 / 8)  # the failed request: 0
+    assert result.fraction_penetrating("lensdff") == pytest.approx(2 / 4)  # of evaluated
+    text = write_report(result, tmp_path, command="lensdff benchmark").read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| lensdff | 25.0 %"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[5:8] == ["12.5 %", "50.0 %", "8"]  # held clear, flagged, grasps
+    summary = json.loads((tmp_path / "benchmark.json").read_text())["summary"]["lensdff"]
+    assert summary["held_over_3s_clear"] == pytest.approx(0.125)
+    assert summary["pregrasp_penetration"] == pytest.approx(0.5)
+
+
 def test_the_report_has_the_table_the_chart_and_the_json(tmp_path: Path) -> None:
     result = BenchmarkResult(
         outcomes=[_outcome("lensdff", 0, [3.0, 0.0]), _outcome("lensdff", 1, [3.0, 3.0])],

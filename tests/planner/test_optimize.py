@@ -20,11 +20,13 @@ from lensdff.planner.optimize import (
     _Problem,
     approach_ranked,
     approach_rise,
+    clearance_ranked,
     closing_direction,
     dense_energy,
     opened_preshape,
     optimize,
     plan_grasps,
+    preshape_depth_below,
     pushed_target,
     sample_only,
 )
@@ -269,6 +271,78 @@ def test_collision_penalty_lifts_hand_points_out_of_the_table(can) -> None:
 
     assert lowest(on) > lowest(off)
     assert all(g.e_collision >= 0.0 for g in on)
+
+
+def test_collision_penalty_lifts_the_pre_shape_out_of_the_table(can) -> None:
+    # The penalty reads the whole hand in the pre-shape the grasp starts from (here the
+    # cylindrical open shape, thumb extended), not only the optimised hand.
+    field, demo = can
+    initial = perturbed(demo, 4, seed=5)
+    initial.T_world_palm[:, 2, 3] -= 0.04
+    config = dataclasses.replace(FAST, iterations=100)
+    on = optimize(
+        field,
+        demo,
+        field,
+        "cylindrical",
+        dataclasses.replace(config, use_collision=True, collision_weight=10.0),
+        table_z=0.0,
+        initial=initial,
+    )
+    off = optimize(field, demo, field, "cylindrical", config, table_z=0.0, initial=initial)
+    assert preshape_depth_below(on, 0.0).mean() < preshape_depth_below(off, 0.0).mean()
+
+
+def test_collision_penalty_keeps_the_hand_off_other_scene_points(can) -> None:
+    # A neighbour where the thumb side of the initial wraps is: with the penalty the
+    # optimised hands keep farther from its points.
+    field, demo = can
+    initial = perturbed(demo, 4, seed=5)
+    config = dataclasses.replace(FAST, iterations=100)
+    whole = HandPoints(dataclasses.replace(config, inner_side_only=False), "cylindrical")
+    start = whole.world_fk(
+        torch.as_tensor(initial.joints[:1], dtype=torch.float32),
+        torch.as_tensor(initial.T_world_palm[:1], dtype=torch.float32),
+    )[0].numpy()
+    centre = field.points.mean(axis=0)
+    neighbour = start[np.linalg.norm(start - centre, axis=1) > 0.06]  # away from the can
+
+    def closest(grasps) -> float:
+        joints = torch.as_tensor(np.stack([g.joints for g in grasps]), dtype=torch.float32)
+        T = torch.as_tensor(np.stack([g.T_world_palm for g in grasps]), dtype=torch.float32)
+        points = whole.world_fk(joints, T).reshape(-1, 3).numpy()
+        d = np.linalg.norm(points[:, None, :] - neighbour[None, :, :], axis=-1)
+        return float((d < 0.01).mean())
+
+    kwargs = dict(table_z=None, initial=initial, scene_points=neighbour)
+    on = optimize(
+        field,
+        demo,
+        field,
+        "cylindrical",
+        dataclasses.replace(config, use_collision=True, collision_weight=10.0),
+        **kwargs,
+    )
+    off = optimize(field, demo, field, "cylindrical", config, **kwargs)
+    assert closest(on) < closest(off)
+
+
+def test_clearance_ranking_puts_grasps_reaching_into_the_table_last() -> None:
+    def grasp(height_m: float, energy: float) -> PlannedGrasp:
+        T = np.eye(4)
+        T[:3, :3] = [[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]  # palm x down
+        T[2, 3] = height_m
+        joints = primitive_mapping("pinch").open_joints
+        return PlannedGrasp(
+            "pinch", T, joints.copy(), joints.copy(), joints.copy(), np.zeros(1), energy=energy
+        )
+
+    low, high = grasp(0.0, 1.0), grasp(0.5, 2.0)  # the palm on the table, and 50 cm above
+    depth = preshape_depth_below([low, high], 0.0)
+    assert depth[0] > 0.05 and depth[1] == 0.0
+    assert [g.energy for g in clearance_ranked([low, high], 0.0, 0.005)] == [2.0, 1.0]
+    # Both clear of a table 1 m lower: the energy order stays.
+    assert [g.energy for g in clearance_ranked([low, high], -1.0, 0.005)] == [1.0, 2.0]
 
 
 def test_target_joints_are_pushed_past_contact() -> None:
