@@ -60,7 +60,7 @@ CALL_TIMEOUT_S = 30.0
 
 def planner_config_from_env(env: dict[str, str] | None = None) -> PlannerConfig:
     """`PlannerConfig` with `LENSDFF_PLANNER_<FIELD>` overrides of its scalar and name-list
-    fields, e.g. LENSDFF_PLANNER_ITERATIONS=300, LENSDFF_PLANNER_USE_COLLISION=1,
+    fields, e.g. LENSDFF_PLANNER_ITERATIONS=300, LENSDFF_PLANNER_USE_COLLISION=0,
     LENSDFF_PLANNER_PRESHAPE_OPEN_PRIMITIVES=tripod,hook."""
     env = dict(os.environ) if env is None else env
     defaults = PlannerConfig()
