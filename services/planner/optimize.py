@@ -15,9 +15,10 @@ initial grasps together as one batch, to minimise
 - E_norm: 1 - cos of the angle between the palm's x-axis and its initial (normal-based)
   direction: the paper's "normal restriction".
 - E_coll (ours, on by default, `use_collision`): points of the whole hand (back of the
-  palm included) below the table plane, both as optimised and in the pre-shape the
-  grasp will start from, and feature points within `collision_margin_m` of other scene
-  points; squared depth in units of `collision_scale_m`, averaged over the points. With
+  palm included), both as optimised and in the pre-shape the grasp will start from,
+  below the table plane and within `collision_margin_m` of other scene points (what
+  else the view shows, `lensdff.planner.obstacles`); squared depth in units of
+  `collision_scale_m`, averaged over the points. With
   it on, grasps whose pre-shape still reaches below the table by more than
   `clearance_tolerance_m` are ranked after the others (`clearance_ranked`).
 
@@ -440,6 +441,7 @@ class _Problem:
                 with torch.no_grad():
                     self.open_fingers_base = self.clear_hand._fingers_fk(self.open_joints[None])
         self.scene_tree = None
+        self.scene_nearest: torch.Tensor | None = None  # (B, 2 M', 3), per neighbour search
         if scene_points is not None and len(scene_points) > 0:
             self.scene_points_t = torch.as_tensor(np.asarray(scene_points, dtype=np.float32))
             self.scene_tree = cKDTree(np.asarray(scene_points, dtype=np.float64))
@@ -511,7 +513,7 @@ class _Problem:
         if self.table_z is not None:
             depth = depth + torch.relu(self.table_z - hand[..., 2])
         if self.scene_tree is not None:
-            if refresh or getattr(self, "scene_nearest", None) is None:
+            if refresh or self.scene_nearest is None:
                 flat = hand.detach().reshape(-1, 3)
                 # Only neighbours that can come within the margin before the next search
                 # matter; the bounded search skips the rest (found = index < S).
