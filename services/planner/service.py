@@ -231,7 +231,7 @@ class PlannerService(Service):
         timings.update({f"distill_{k}": v for k, v in field.timings_s.items()})
         timings["alignment"] = field.timings_s.get("align", 0.0)
         t0 = time.perf_counter()
-        collision = self.config.use_collision if request.collision is None else request.collision
+        collision = self._collision_on(request.collision)
         obstacles = None
         if collision:
             # The rest of the view the target was found in: neighbours to keep clear of.
@@ -328,6 +328,10 @@ class PlannerService(Service):
         except LensdffError as error:
             raise type(error)(f"{service}/{verb}: {error.message}", details=error.details) from None
 
+    def _collision_on(self, requested: bool | None) -> bool:
+        """A request's `collision`, or the planner's setting where it has none."""
+        return self.config.use_collision if requested is None else requested
+
     def _optimize(  # type: ignore[no-untyped-def]
         self,
         demo_field,
@@ -364,7 +368,7 @@ class PlannerService(Service):
             replace(
                 self.config,
                 seed=seed,
-                use_collision=self.config.use_collision if collision is None else collision,
+                use_collision=self._collision_on(collision),
             ),
             table_z=table_z,
             scene_points=scene_points,

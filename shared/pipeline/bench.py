@@ -37,9 +37,9 @@ from lensdff.shared.pipeline.record import scene_of
 METHODS: tuple[str, ...] = ("sampler", "none", "enhance", "lensdff")
 # Beyond the alignment ablations: multi-view test clouds (every test view that shows the
 # target, fused), single-view demos (the points of the demo's first view only), the
-# planner without its collision penalty (the hand below the table plane or near the other
-# objects the view shows; on by default) and the paper's demo retrieval (grasp feature
-# against the test prompt) instead of distill's validated one.
+# planner without its collision penalty (which is on by default: it keeps the hand above
+# the table plane and off the other objects the view shows) and the paper's demo retrieval
+# (grasp feature against the test prompt) instead of distill's validated one.
 ABLATIONS: tuple[str, ...] = (
     "lensdff_multiview",
     "lensdff_single_view_demo",

@@ -247,10 +247,10 @@ def test_the_gram_form_of_the_dense_energy_equals_the_direct_one_with_its_gradie
     torch.testing.assert_close(gram_grad, direct_grad, rtol=1e-4, atol=1e-5)
 
 
-def test_collision_penalty_lifts_hand_points_out_of_the_table(can) -> None:
+def with_and_without_collision(can, initial: SampledGrasps, **kwargs):
+    """The can's field optimised from `initial` with a strong collision penalty and with
+    none: (on, off), each a list of planned grasps."""
     field, demo = can
-    initial = perturbed(demo, 4, seed=5)
-    initial.T_world_palm[:, 2, 3] -= 0.04  # push the wrap 4 cm down: fingers into the table
     config = dataclasses.replace(FAST, iterations=100)
     on = optimize(
         field,
@@ -258,11 +258,31 @@ def test_collision_penalty_lifts_hand_points_out_of_the_table(can) -> None:
         field,
         "cylindrical",
         dataclasses.replace(config, use_collision=True, collision_weight=10.0),
-        table_z=0.0,
         initial=initial,
+        **kwargs,
     )
-    off = optimize(field, demo, field, "cylindrical", config, table_z=0.0, initial=initial)
-    hand = HandPoints(config, "cylindrical")
+    off = optimize(
+        field,
+        demo,
+        field,
+        "cylindrical",
+        dataclasses.replace(config, use_collision=False),
+        initial=initial,
+        **kwargs,
+    )
+    return on, off
+
+
+def sunk_wraps(demo: DemoGrasp) -> SampledGrasps:
+    """Perturbed copies of the can wrap pushed 4 cm down: fingers into a table at z = 0."""
+    initial = perturbed(demo, 4, seed=5)
+    initial.T_world_palm[:, 2, 3] -= 0.04
+    return initial
+
+
+def test_collision_penalty_lifts_hand_points_out_of_the_table(can) -> None:
+    on, off = with_and_without_collision(can, sunk_wraps(can[1]), table_z=0.0)
+    hand = HandPoints(FAST, "cylindrical")
 
     def lowest(grasps) -> float:
         joints = torch.as_tensor(np.stack([g.joints for g in grasps]), dtype=torch.float32)
@@ -276,20 +296,7 @@ def test_collision_penalty_lifts_hand_points_out_of_the_table(can) -> None:
 def test_collision_penalty_lifts_the_pre_shape_out_of_the_table(can) -> None:
     # The penalty reads the whole hand in the pre-shape the grasp starts from (here the
     # cylindrical open shape, thumb extended), not only the optimised hand.
-    field, demo = can
-    initial = perturbed(demo, 4, seed=5)
-    initial.T_world_palm[:, 2, 3] -= 0.04
-    config = dataclasses.replace(FAST, iterations=100)
-    on = optimize(
-        field,
-        demo,
-        field,
-        "cylindrical",
-        dataclasses.replace(config, use_collision=True, collision_weight=10.0),
-        table_z=0.0,
-        initial=initial,
-    )
-    off = optimize(field, demo, field, "cylindrical", config, table_z=0.0, initial=initial)
+    on, off = with_and_without_collision(can, sunk_wraps(can[1]), table_z=0.0)
     assert preshape_depth_below(on, 0.0).mean() < preshape_depth_below(off, 0.0).mean()
 
 
@@ -298,8 +305,7 @@ def test_collision_penalty_keeps_the_hand_off_other_scene_points(can) -> None:
     # optimised hands keep farther from its points.
     field, demo = can
     initial = perturbed(demo, 4, seed=5)
-    config = dataclasses.replace(FAST, iterations=100)
-    whole = HandPoints(dataclasses.replace(config, inner_side_only=False), "cylindrical")
+    whole = HandPoints(dataclasses.replace(FAST, inner_side_only=False), "cylindrical")
     start = whole.world_fk(
         torch.as_tensor(initial.joints[:1], dtype=torch.float32),
         torch.as_tensor(initial.T_world_palm[:1], dtype=torch.float32),
@@ -314,16 +320,7 @@ def test_collision_penalty_keeps_the_hand_off_other_scene_points(can) -> None:
         d = np.linalg.norm(points[:, None, :] - neighbour[None, :, :], axis=-1)
         return float((d < 0.01).mean())
 
-    kwargs = dict(table_z=None, initial=initial, scene_points=neighbour)
-    on = optimize(
-        field,
-        demo,
-        field,
-        "cylindrical",
-        dataclasses.replace(config, use_collision=True, collision_weight=10.0),
-        **kwargs,
-    )
-    off = optimize(field, demo, field, "cylindrical", config, **kwargs)
+    on, off = with_and_without_collision(can, initial, table_z=None, scene_points=neighbour)
     assert closest(on) < closest(off)
 
 
