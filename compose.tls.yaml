@@ -3,6 +3,8 @@
 #   bash docker/zenoh/make-dev-certs.sh       # once: docker/zenoh/certs/ (development CA)
 #   docker compose -f compose.yaml -f compose.tls.yaml up -d
 #
+# TORCH_INDEX_URL must be set for every command, as for compose.yaml alone (its header).
+#
 # The router takes only tls/ connections with a user:password from certs/credentials.txt;
 # each service reads the CA and its password from /certs/client.json5 (LENSDFF_ZENOH_CONFIG).
 # HTTP (REST plugin) has no authentication, so it listens on the router container's

@@ -6,12 +6,19 @@
 #   docker compose up -d                                    # CPU stack
 #   docker compose --profile gpu up -d --scale perception=0 # perception on the GPU instead
 #   docker compose -f compose.yaml -f compose.tls.yaml up -d  # TLS + user/password
+#
+# TORCH_INDEX_URL (a CPU wheel index of PyTorch, or a mirror of one) must be set, in the
+# shell or in a .env file next to this one: pip's default index serves a CUDA build of torch
+# on x86_64 Linux, which the CPU images' variant check would refuse only after a multi-GB
+# download. Compose interpolates the whole file for every command, so `ps`, `logs` and
+# `down` stop with the same message when it is unset; any value does for commands that do
+# not build (docs/deployment.md).
 x-build: &build
   context: .
   dockerfile: docker/Dockerfile
   args:
     TORCH_VARIANT: cpu
-    TORCH_INDEX_URL: ${TORCH_INDEX_URL:-}
+    TORCH_INDEX_URL: ${TORCH_INDEX_URL:?set it to a CPU wheel index of PyTorch, docs/deployment.md}
 
 x-service: &service
   restart: unless-stopped
@@ -53,7 +60,10 @@ services:
       start_period: 120s
 
   # The gpu profile: perception with the CUDA build of torch on one NVIDIA GPU. Set
-  # TORCH_CUDA_INDEX_URL to a CUDA wheel index of PyTorch before building.
+  # TORCH_CUDA_INDEX_URL to a CUDA wheel index of PyTorch before building. Empty, pip's
+  # default index is used: on x86_64 Linux it serves a CUDA build (for the CUDA version
+  # PyTorch chose), which the variant check accepts. Not required with `:?`, since that
+  # would stop every command of this file, CPU-only ones included, when it is unset.
   perception-gpu:
     <<: *service
     profiles: [gpu]

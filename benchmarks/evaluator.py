@@ -86,10 +86,8 @@ def main() -> None:
             f"trials/s; held 3 s: {held[workers]}/{total}"
         )
     assert held[1] == held[2], "results must not depend on the worker count"
-    print(
-        f"trials_per_s_1worker={rates[1]:.2f} trials_per_s_2workers={rates[2]:.2f} "
-        f"grasps={total} held3s={held[1]}"
-    )
+    print(f"grasps={total} held3s={held[1]}")
+    print(f"trials_per_s_1worker={rates[1]:.2f} trials_per_s_2workers={rates[2]:.2f}")
 
 
 if __name__ == "__main__":

@@ -168,9 +168,9 @@ def main(argv: list[str] | None = None) -> int:
         + ", ".join(f"{stage} {statistics.median(v):.1f}" for stage, v in stages.items())
     )
     median_ms = statistics.median(view_ms) if view_ms else float("nan")
+    print(f"absent_accepted={absent:.3f} absent_accepted_no_check={absent_no_check:.3f}")
     print(
         f"select_acc_named={named:.3f} select_acc_paraphrase={paraphrase:.3f} "
-        f"absent_accepted={absent:.3f} absent_accepted_no_check={absent_no_check:.3f} "
         f"part_acc={parts['part_handle']:.3f} view_ms_median={median_ms:.1f}"
     )
     return 0

@@ -17,8 +17,9 @@
   test scenes (the 12 targets, 10 grasps each), over a live local stack with the
   benchmark's demo set (recorded if missing), judged by the evaluator. `--no-sim` skips it.
 
-The last line is machine-readable: `optimize_s_median=... optimize_raw_s_median=...
-dense_s_median=... speedup_vs_dense=... held3s_optimized=... held3s_sampler=...`.
+The last line is machine-readable: `optimize_s_median=... dense_s_median=...
+speedup_vs_dense=... held3s_optimized=... held3s_sampler=...` (without the two held3s
+fields under `--no-sim`); the line before it `optimize_raw_s_median=...`.
 """
 
 from __future__ import annotations
@@ -101,6 +102,32 @@ def time_optimize(field: Field, demo: DemoGrasp, config: PlannerConfig, repeats:
     return times
 
 
+def time_neighbour_search(
+    field: Field, demo: DemoGrasp, config: PlannerConfig
+) -> tuple[float, float]:
+    """(seconds in the neighbour search, seconds of the whole `optimize`) of one call: the
+    search and what is cached with it (`_Problem.refresh`, every `refresh_every`
+    iterations), timed by wrapping it."""
+    from lensdff.planner import optimize as module
+
+    spent = [0.0]
+    original = module._Problem.refresh
+
+    def timed(self, points_world):  # type: ignore[no-untyped-def]
+        start = time.perf_counter()
+        original(self, points_world)
+        spent[0] += time.perf_counter() - start
+
+    module._Problem.refresh = timed  # type: ignore[method-assign]
+    try:
+        start = time.perf_counter()
+        optimize(field, demo, field, "cylindrical", config, table_z=0.0)
+        total = time.perf_counter() - start
+    finally:
+        module._Problem.refresh = original  # type: ignore[method-assign]
+    return spent[0], total
+
+
 def time_dense(field: Field, demo: DemoGrasp, config: PlannerConfig, iterations: int) -> float:
     """Seconds per iteration of the dense SparseDFF-style loop (module docstring)."""
     hand = HandPoints(PlannerConfig(fk_table_steps=None), "cylindrical")
@@ -170,9 +197,14 @@ def measurements(repeats: int, dense_iterations: int) -> dict[str, float]:
         + " s"
     )
     print(f"dense baseline: {dense_per_iteration * 1e3:.1f} ms/iteration over {dense_iterations}")
+    search, whole = time_neighbour_search(field, demo, config)
+    print(
+        f"neighbour search (every {config.features.refresh_every} iterations, k="
+        f"{config.features.k}): {search:.3f} s of {whole:.3f} s ({100 * search / whole:.1f} %)"
+    )
+    print(f"optimize_raw_s_median={statistics.median(raw_times):.3f}")
     return {
         "optimize_s_median": optimize_s,
-        "optimize_raw_s_median": statistics.median(raw_times),
         "dense_s_median": dense_s,
         "speedup_vs_dense": dense_s / optimize_s,
     }

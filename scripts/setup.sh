@@ -11,15 +11,28 @@ as_root() {
     if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo "$@"; fi
 }
 
-# open3d loads libusb at import time; venv needs python3-venv on Debian/Ubuntu.
+# The system libraries the image installs too (docker/Dockerfile): open3d 0.20, which
+# perception imports at start, links libusb-1.0.so.0, libGL.so.1, libEGL.so.1, libX11.so.6
+# and libudev.so.1; torch uses libgomp.so.1. Debian 12 / Ubuntu 22.04+ package names. venv
+# needs python3-venv on Debian/Ubuntu.
+system_debs=(libusb-1.0-0 libgl1 libegl1 libx11-6 libudev1 libgomp1)
+deb_installed() {  # installed, not just known to dpkg or removed with its config kept
+    case "$(dpkg-query -W -f='${Status}\n' "$1" 2>/dev/null)" in
+        *" ok installed"*) return 0 ;;
+        *) return 1 ;;
+    esac
+}
 missing_debs=()
-dpkg -s libusb-1.0-0 >/dev/null 2>&1 || missing_debs+=(libusb-1.0-0)
+for deb in "${system_debs[@]}"; do
+    deb_installed "$deb" || missing_debs+=("$deb")
+done
 "$python" -m venv --help >/dev/null 2>&1 && "$python" -c "import ensurepip" >/dev/null 2>&1 \
     || missing_debs+=(python3-venv)
 if [ "${#missing_debs[@]}" -gt 0 ]; then
     echo "[setup] installing Debian packages: ${missing_debs[*]}"
     as_root apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive as_root apt-get install -y -qq "${missing_debs[@]}"
+    # env: sudo drops the caller's environment, DEBIAN_FRONTEND included.
+    as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing_debs[@]}"
 fi
 
 if [ ! -x "$venv/bin/python" ]; then

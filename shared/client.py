@@ -199,7 +199,7 @@ class Client:
             timeout=timeout_s,
             attachment=RequestMeta(timeout_s).encode(),
             target=zenoh.QueryTarget.BEST_MATCHING,
-            # Replies inherit the query's QoS: block rather than drop large messages.
+            # Block rather than drop a large request (the services reply with BLOCK too).
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
         for reply in replies:

@@ -391,6 +391,20 @@ class DemoValidationReply(Message):
     demo: DemoSummary
 
 
+class TauRequest(Message):
+    """Eq. 2's threshold of a vision-language backend in distill's store: read it
+    (`tau` null) or set it (`lensdff tune tau`), from the next `field` request on."""
+
+    backend: str = Field(min_length=1, max_length=512)
+    tau: float | None = Field(default=None, ge=-1.0, le=1.0, allow_inf_nan=False)
+
+
+class TauReply(Message):
+    backend: str  # the key the threshold is stored under (`clip` for every CLIP backend)
+    tau: float
+    tuned: bool  # set by `lensdff tune tau` (else the backend's configured default)
+
+
 class FieldRequest(Message):
     """Retrieve a demo for a test object and align both fields to the test prompt."""
 

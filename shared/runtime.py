@@ -326,7 +326,15 @@ class Service:
                     )
                 body, encoding = encode_for_send(reply)
                 echo = RequestMeta(request_id=meta.request_id).encode() if meta.request_id else None
-                query.reply(key, body, encoding=encoding, attachment=echo)
+                # Blocking congestion control, named rather than left to zenoh's reply
+                # default: a multi-megabyte reply waits for the link instead of being dropped.
+                query.reply(
+                    key,
+                    body,
+                    encoding=encoding,
+                    attachment=echo,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                )
                 return True
             except LensdffError as error:
                 error.service = error.service or self.name

@@ -42,6 +42,8 @@ from lensdff.shared.messages import (
     SampleRequest,
     SceneReply,
     SceneRequest,
+    TauReply,
+    TauRequest,
     TextFeatures,
     TextRequest,
 )
@@ -156,6 +158,13 @@ SERVICE_VERBS["distill"] = (
         DemoValidationRequest,
         DemoValidationReply,
         "set a demo's validation tally: held of grasps (plain JSON; `lensdff tune demos`)",
+        max_payload_bytes=64 * KiB,
+    ),
+    VerbContract(
+        "tau",
+        TauRequest,
+        TauReply,
+        "read or set a backend's Eq. 2 threshold (plain JSON; `lensdff tune tau`)",
         max_payload_bytes=64 * KiB,
     ),
     VerbContract(

@@ -9,13 +9,18 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from lensdff.shared import messages as m
 
-finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False, width=32)
 names = st.text(st.characters(codec="utf-8", exclude_categories=("Cs",)), min_size=1, max_size=24)
 prompts = st.text(min_size=1, max_size=60)
 
 
 def float_array(dtype: str, shape: Any) -> st.SearchStrategy[np.ndarray]:
-    return hnp.arrays(np.dtype(dtype), shape, elements=finite)
+    """Finite values the dtype holds exactly (a float32 value drawn for a float16 array
+    is rounded, and a subnormal one may flush to zero: hypothesis refuses both)."""
+    width = np.dtype(dtype).itemsize * 8
+    elements = st.floats(
+        -1e3, 1e3, allow_nan=False, allow_infinity=False, allow_subnormal=False, width=width
+    )
+    return hnp.arrays(np.dtype(dtype), shape, elements=elements)
 
 
 @st.composite
@@ -291,6 +296,12 @@ MESSAGES: dict[type[m.Message], st.SearchStrategy[Any]] = {
         grasps=st.integers(50, 100),
     ),
     m.DemoValidationReply: st.builds(m.DemoValidationReply, demo=demo_summaries),
+    m.TauRequest: st.builds(
+        m.TauRequest, backend=names, tau=st.none() | st.floats(-1.0, 1.0, allow_nan=False)
+    ),
+    m.TauReply: st.builds(
+        m.TauReply, backend=names, tau=st.floats(-1.0, 1.0, allow_nan=False), tuned=st.booleans()
+    ),
     m.FieldRequest: field_requests(),
     m.FieldReply: field_replies(),
     m.OptimizeRequest: st.builds(

@@ -7,6 +7,8 @@ Verbs (contracts in `lensdff.shared.verbs`):
 - `demos/list`, `demos/get`, `demos/delete`.
 - `demos/validation`: a demo's validation tally (held of grasps), which "validated"
   retrieval ranks by (`lensdff tune demos` measures and sends it).
+- `tau`: read or set a backend's Eq. 2 threshold, kept in `<data dir>/tau.json`
+  (`lensdff tune tau` sets the one it measured).
 - `field`: test cloud(s) + the test prompt's feature + primitive + mode -> the retrieved
   demo and both fields aligned at query time (Eq. 1-3), in rank-one form.
 
@@ -28,6 +30,7 @@ import json
 import logging
 import os
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -65,6 +68,8 @@ from lensdff.shared.messages import (
     FieldRequest,
     Grasp,
     ObjectCloud,
+    TauReply,
+    TauRequest,
 )
 from lensdff.shared.runtime import Service, run_service
 
@@ -208,6 +213,7 @@ class DistillService(Service):
         self.store = DemoStore(self.distill.data_dir, backend=self.distill.backend)
         self._tau_file = self.distill.data_dir / TAU_FILE
         self._tau_cache: tuple[float, dict[str, float]] | None = None
+        self._tau_lock = threading.Lock()  # one writer of tau.json at a time
         log.info("demo store %s: %d demos", self.store.path, len(self.store.list()))
         for verb, handler in (
             ("demos/add", self.add),
@@ -215,6 +221,7 @@ class DistillService(Service):
             ("demos/get", self.get),
             ("demos/delete", self.delete),
             ("demos/validation", self.set_validation),
+            ("tau", self.tau_verb),
             ("field", self.field),
         ):
             self.serve(verb, handler)
@@ -244,6 +251,17 @@ class DistillService(Service):
             if key in tuned:
                 return tuned[key]
         return self.config.tau_for(tau_key(backend))
+
+    def tau_verb(self, request: TauRequest) -> TauReply:
+        """Read the threshold a backend's `field` requests use, or set it (atomically)."""
+        key = tau_key(request.backend)
+        if request.tau is not None:
+            self._check_backend(request.backend, "this tau was measured with demos that")
+            with self._tau_lock:
+                write_tau_file(self._tau_file, key, request.tau)
+            log.info("tau for %s set to %.3f (%s)", key, request.tau, self._tau_file)
+        tuned = read_tau_file(self._tau_file)
+        return TauReply(backend=key, tau=self.tau(request.backend), tuned=key in tuned)
 
     def _check_backend(self, backend: str, what: str) -> None:
         if self.distill.backend is not None and backend != self.distill.backend:

@@ -201,6 +201,7 @@ class PlannerService(Service):
                 table_z=request.table_z_m,
             )
             timings["sampling"] = time.perf_counter() - t0
+            timings["transport"] = timings["perception_transport"]
             timings["total"] = time.perf_counter() - started
             return GraspReply(
                 grasps=grasps_of(ranked, None),
@@ -229,6 +230,9 @@ class PlannerService(Service):
         assert isinstance(field, FieldReply)
         timings["distill_call"] = time.perf_counter() - t0
         timings.update({f"distill_{k}": v for k, v in field.timings_s.items()})
+        timings["distill_transport"] = max(
+            0.0, timings["distill_call"] - field.timings_s.get("total", timings["distill_call"])
+        )
         timings["alignment"] = field.timings_s.get("align", 0.0)
         t0 = time.perf_counter()
         collision = self._collision_on(request.collision)
@@ -251,6 +255,7 @@ class PlannerService(Service):
             obstacles,
         )
         timings["optimisation"] = time.perf_counter() - t0
+        timings["transport"] = timings["perception_transport"] + timings["distill_transport"]
         timings["total"] = time.perf_counter() - started
         return GraspReply(
             grasps=grasps_of(ranked, field.demo.demo_id),
@@ -289,10 +294,14 @@ class PlannerService(Service):
         skipped: list[str] = []
         t0 = time.perf_counter()
         for index in range(len(request.observations)):
+            t_view = time.perf_counter()
             reply = self._perceive_view(request, index, skipped)
             if reply is not None:
-                timings["perception_call"] = time.perf_counter() - t0
-                timings["perception"] = reply.timings_s.get("total", timings["perception_call"])
+                now = time.perf_counter()
+                timings["perception_call"] = now - t0  # every view tried
+                timings["perception"] = reply.timings_s.get("total", now - t_view)
+                # The call that found it, beyond perception's own time: on the wire.
+                timings["perception_transport"] = max(0.0, now - t_view - timings["perception"])
                 return reply, index, skipped
         raise NotFoundError(
             f"perception found {request.prompt!r} in none of the {len(request.observations)} views",

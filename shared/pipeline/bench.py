@@ -233,10 +233,11 @@ def run_target(
         outcome.demo_id = reply.demo_id
         outcome.similarity = reply.similarity
         outcome.timings_s = dict(reply.timings_s)
-        # What the robot's caller waited for beyond the planner's own stages.
+        # On the wire: the caller's round trip beyond the planner's own time, and the
+        # planner's calls to perception and distill beyond theirs.
         outcome.timings_s["transport"] = max(
             0.0, round_trip - reply.timings_s.get("total", round_trip)
-        )
+        ) + reply.timings_s.get("transport", 0.0)
         started = time.perf_counter()
         evaluated = client.request(
             "evaluator",

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -302,6 +303,7 @@ def grasp_main(args: argparse.Namespace) -> int:
             timeout_s=args.timeout_s,
         )
         assert isinstance(views, ObserveReply)
+        started = time.perf_counter()
         reply = client.request(
             "planner",
             "grasp",
@@ -318,11 +320,19 @@ def grasp_main(args: argparse.Namespace) -> int:
             timeout_s=args.timeout_s,
         )
         assert isinstance(reply, GraspReply)
+        round_trip = time.perf_counter() - started
         print(
             f"scene {scene.scene_id}: {', '.join(o.name for o in scene.objects)}; target {target}; "
             f"view {reply.view_index}; demo {reply.demo_id}; s = {reply.similarity}"
         )
         print("stages: " + ", ".join(f"{k} {v:.3f} s" for k, v in reply.timings_s.items()))
+        transport = reply.timings_s.get("transport", 0.0) + max(
+            0.0, round_trip - reply.timings_s.get("total", round_trip)
+        )
+        print(
+            f"round trip {round_trip:.3f} s; transport {transport:.3f} s (this call and the "
+            "planner's calls, beyond the services' own time)"
+        )
         results = None
         if args.evaluate:
             evaluated = client.request(

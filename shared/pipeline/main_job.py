@@ -1,6 +1,8 @@
 """The main job (`lensdff run`) and the benchmark (`lensdff benchmark`, benchmarks/sim.py).
 
 1. start the local stack (router + four services as processes), or use the one running;
+   with `--connect` / `LENSDFF_ZENOH_CONNECT`, the stack behind that router instead (a
+   compose stack, services on other hosts), which is neither started nor stopped;
 2. make sure the demo store holds the demos the test targets need (record missing ones
    in simulation; they persist, so later runs load them);
 3. for every test scene and target: render the test views, ask the planner's `grasp`
@@ -12,14 +14,18 @@ Everything crosses Zenoh exactly as it would across hosts.
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 from lensdff.shared.client import Client
-from lensdff.shared.errors import LensdffError
+from lensdff.shared.config import runtime_settings
+from lensdff.shared.errors import LensdffError, UnavailableError
+from lensdff.shared.keys import SERVICES
 from lensdff.shared.messages import DemoList, DemoListRequest, DemoSummary, Health
 from lensdff.shared.pipeline.bench import (
     ALL_METHODS,
@@ -195,6 +201,38 @@ def summary_line(result: BenchmarkResult) -> str:
     return " ".join(fields)
 
 
+@contextmanager
+def pipeline_client(args: argparse.Namespace, *, keep_stack: bool = False) -> Iterator[Client]:
+    """A client of the stack a pipeline command works with. With a router named
+    (`--connect` or `LENSDFF_ZENOH_CONNECT`): the services behind it, checked first and
+    left running. Otherwise the local stack of `--run-dir` (started here if it is not
+    running, and then stopped afterwards unless `keep_stack`)."""
+    named = getattr(args, "zenoh_connect", None) or os.environ.get("LENSDFF_ZENOH_CONNECT")
+    if named:
+        settings = runtime_settings(args, connect_timeout_s=10.0)
+        endpoints = ", ".join(settings.zenoh.connect)
+        with Client.connect(settings) as client:
+            for name in SERVICES:
+                try:
+                    client.request(name, "health", timeout_s=10.0)
+                except LensdffError as error:
+                    raise UnavailableError(
+                        f"no {name} service answers through {endpoints} (prefix "
+                        f"{settings.prefix!r}): {error}. Start the stack there, or unset "
+                        "--connect / LENSDFF_ZENOH_CONNECT to run on a local stack"
+                    ) from None
+            print(f"using the stack behind {endpoints} (prefix {settings.prefix!r})", flush=True)
+            yield client
+        return
+    stack, started_here = _stack_for(getattr(args, "run_dir", None) or default_run_dir())
+    try:
+        with stack.connect() as client:
+            yield client
+    finally:
+        if started_here and not keep_stack:
+            stack.down()
+
+
 def _stack_for(run_dir: Path) -> tuple[LocalStack, bool]:
     existing = LocalStack.load(run_dir)
     if (
@@ -224,7 +262,7 @@ def layouts_arg(text: str) -> tuple[int, ...]:
 
 
 def add_arguments(parser: argparse.ArgumentParser, *, main_job: bool) -> None:
-    parser.add_argument("--out", type=Path, default=Path("lensdff-report"), help="report folder")
+    parser.add_argument("--out", type=Path, default=Path("report"), help="report folder")
     parser.add_argument("--run-dir", type=Path, default=None, help="default ~/.lensdff/stack")
     parser.add_argument("--grasps", type=int, default=10, help="grasps per target (paper: 10)")
     parser.add_argument(
@@ -267,20 +305,15 @@ def run(args: argparse.Namespace, *, main_job: bool) -> int:
         raise ValueError(f"unknown methods {sorted(unknown)}; choose from {', '.join(ALL_METHODS)}")
     layouts = args.layouts or (FULL_LAYOUTS if args.full else (0,))
     draw = "lensdff" in methods and not getattr(args, "no_pictures", False)
-    stack, started_here = _stack_for(args.run_dir or default_run_dir())
     fields: list[Path] = []
-    try:
-        with stack.connect() as client:
-            for note in ensure_demos(client, full=args.full, retry_failed=args.retry_demos):
-                print(note, flush=True)
-            if args.full:
-                print(ensure_validation(client), flush=True)
-            result = benchmark(client, methods, layouts, args.grasps)
-            if draw:  # the fields are asked of the services, so while the stack is up
-                fields = field_pictures(client, result, args.out)
-    finally:
-        if started_here and not getattr(args, "keep_stack", False):
-            stack.down()
+    with pipeline_client(args, keep_stack=getattr(args, "keep_stack", False)) as client:
+        for note in ensure_demos(client, full=args.full, retry_failed=args.retry_demos):
+            print(note, flush=True)
+        if args.full:
+            print(ensure_validation(client), flush=True)
+        result = benchmark(client, methods, layouts, args.grasps)
+        if draw:  # the fields are asked of the services, so while the stack is up
+            fields = field_pictures(client, result, args.out)
     pictures = grasp_pictures(result, args.out) if draw else []
     report = write_report(result, args.out, pictures, fields, command=_command_line())
     if args.json is not None:

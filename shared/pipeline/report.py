@@ -10,6 +10,7 @@ import html
 import os
 import platform
 import statistics
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -235,6 +236,28 @@ def findings(result: BenchmarkResult) -> list[str]:
             "(what a robot could execute as planned; the paper's protocol does not check it): "
             + ", ".join(f"{m} {100 * clear[m]:.1f} %" for m in result.methods())
             + "."
+        )
+    # The paper's representation ablation: multi-view demo + single-view test (lensdff)
+    # above single-view demo + single-view test, above multi-view demo + multi-view test.
+    views = [m for m in ("lensdff_multiview", "lensdff_single_view_demo", "lensdff") if m in held]
+    if len(views) == 3:
+        ordered = held["lensdff_multiview"] < held["lensdff_single_view_demo"] < held["lensdff"]
+        figures = ", ".join(f"{m} {100 * held[m]:.1f} %" for m in views)
+        lines.append(
+            f"Representation ablation ({figures}; paper "
+            + " / ".join(f"{100 * PAPER_HELD3S[m]:g}" for m in views)
+            + " %): "
+            + (
+                "ordered as in the paper."
+                if ordered
+                else "NOT ordered as in the paper: "
+                + "; ".join(
+                    f"{low} {100 * held[low]:.1f} % is not below {high} {100 * held[high]:.1f} %"
+                    for low, high in pairwise(views)
+                    if not held[low] < held[high]
+                )
+                + "."
+            )
         )
     for extra in (
         "lensdff_multiview",

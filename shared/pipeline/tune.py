@@ -7,8 +7,8 @@ excluded from retrieval). Tau only decides, per target, which language vectors a
 uses: each side its own (s >= tau) or both the fused one (s < tau). So every validation
 target is run once each way (tau = -1 forces "own", tau = 1 forces "fused"), and the
 success for any tau is read off exactly: sum over targets of the outcome of the branch
-that tau picks for that target's s. The best tau is written to the distill service's
-`<data dir>/tau.json`, which it re-reads on the next request.
+that tau picks for that target's s. The best tau goes to the distill service (its `tau`
+verb, which keeps it in `<data dir>/tau.json`), used from its next request on.
 """
 
 from __future__ import annotations
@@ -25,8 +25,10 @@ from lensdff.shared.messages import (
     Health,
     ObserveReply,
     ObserveRequest,
+    TauReply,
+    TauRequest,
 )
-from lensdff.shared.pipeline.main_job import _stack_for, ensure_demos, usable_demos
+from lensdff.shared.pipeline.main_job import ensure_demos, pipeline_client, usable_demos
 from lensdff.shared.pipeline.plan import demo_specs
 from lensdff.shared.pipeline.record import scene_of
 from lensdff.shared.pipeline.validation import (
@@ -39,7 +41,6 @@ from lensdff.shared.pipeline.validation import (
     tally_table,
     validation_layouts_arg,
 )
-from lensdff.shared.stack import default_run_dir
 from tqdm import tqdm
 
 TAU_GRID = tuple(round(t, 2) for t in np.arange(0.0, 1.0001, 0.05))
@@ -138,7 +139,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--chart",
         type=Path,
-        default=Path("lensdff-report/demo-validation.png"),
+        default=Path("report/demo-validation.png"),
         help="demos: where to draw the tallies",
     )
     parser.add_argument("--run-dir", type=Path, default=None, help="default ~/.lensdff/stack")
@@ -152,20 +153,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def tune_demos(args: argparse.Namespace) -> int:
     """Validate every usable demo, print the tallies, store them unless --dry-run."""
-    stack, started_here = _stack_for(args.run_dir or default_run_dir())
-    try:
-        with stack.connect() as client:
-            for note in ensure_demos(client, full=True, retry_failed=args.retry_demos):
-                print(note, flush=True)
-            demos, _ = usable_demos(client)
-            tallies = run_validation(
-                client, demos, args.grasps, args.layouts, min_grasps=args.min_grasps
-            )
-            if not args.dry_run:
-                store_tallies(client, tallies)
-    finally:
-        if started_here:
-            stack.down()
+    with pipeline_client(args) as client:
+        for note in ensure_demos(client, full=True, retry_failed=args.retry_demos):
+            print(note, flush=True)
+        demos, _ = usable_demos(client)
+        tallies = run_validation(
+            client, demos, args.grasps, args.layouts, min_grasps=args.min_grasps
+        )
+        if not args.dry_run:
+            store_tallies(client, tallies)
     print(tally_table(tallies))
     print(f"chart: {tally_chart(tallies, args.chart)}")
     if not args.dry_run:
@@ -178,41 +174,34 @@ def tune_demos(args: argparse.Namespace) -> int:
 def main(args: argparse.Namespace) -> int:
     if args.what == "demos":
         return tune_demos(args)
-    from lensdff.distill.service import TAU_FILE, write_tau_file
-
-    stack, started_here = _stack_for(args.run_dir or default_run_dir())
-    try:
-        with stack.connect() as client:
-            for note in ensure_demos(client, full=True, retry_failed=args.retry_demos):
-                print(note, flush=True)
-            health = client.request("distill", "health")
-            perception = client.request("perception", "health")
-            assert isinstance(health, Health) and isinstance(perception, Health)
-            outcomes = validate(client, args.grasps)
-    finally:
-        if started_here:
-            stack.down()
-    from lensdff.distill.domain import DistillConfig
-    from lensdff.distill.service import read_tau_file, tau_key
-
-    backend = tau_key(perception.backends["vision_language"])
-    path = Path(health.backends["store"]).parent / TAU_FILE
-    current = read_tau_file(path).get(backend, DistillConfig().tau_for(backend))
-    print(f"{'object':<16} {'primitive':<12} {'s':>6} {'own':>5} {'fused':>6}")
-    for o in outcomes:
-        s = "" if o.similarity is None else f"{o.similarity:.3f}"
-        print(
-            f"{o.object_name:<16} {o.primitive:<12} {s:>6} {o.held_own:>5} {o.held_fused:>6}"
-            + (f"  ({o.error})" if o.error else "")
-        )
-    curve = success_curve(outcomes)
-    print("tau   held>3s")
-    for tau, value in curve:
-        print(f"{tau:4.2f}  {100 * value:5.1f} %  " + "#" * round(40 * value))
-    chosen = best_tau(curve, current)
-    print(f"best tau for {backend}: {chosen:.2f} (was {current:.2f})")
-    if not args.dry_run:
-        write_tau_file(path, backend, chosen)
-        print(f"wrote {path}; distill uses it from the next request")
-    print(f"tau={chosen:.2f} previous_tau={current:.2f} targets={len(outcomes)}")
+    with pipeline_client(args) as client:
+        for note in ensure_demos(client, full=True, retry_failed=args.retry_demos):
+            print(note, flush=True)
+        perception = client.request("perception", "health")
+        assert isinstance(perception, Health)
+        backend = perception.backends["vision_language"]
+        current = client.request("distill", "tau", TauRequest(backend=backend))
+        assert isinstance(current, TauReply)
+        outcomes = validate(client, args.grasps)
+        print(f"{'object':<16} {'primitive':<12} {'s':>6} {'own':>5} {'fused':>6}")
+        for o in outcomes:
+            s = "" if o.similarity is None else f"{o.similarity:.3f}"
+            print(
+                f"{o.object_name:<16} {o.primitive:<12} {s:>6} {o.held_own:>5} {o.held_fused:>6}"
+                + (f"  ({o.error})" if o.error else "")
+            )
+        curve = success_curve(outcomes)
+        print("tau   held>3s")
+        for tau, value in curve:
+            print(f"{tau:4.2f}  {100 * value:5.1f} %  " + "#" * round(40 * value))
+        chosen = best_tau(curve, current.tau)
+        print(f"best tau for {current.backend}: {chosen:.2f} (was {current.tau:.2f})")
+        if not args.dry_run:
+            stored = client.request("distill", "tau", TauRequest(backend=backend, tau=chosen))
+            assert isinstance(stored, TauReply)
+            print(
+                f"distill stored tau {stored.tau:.2f} for {stored.backend}"
+                "; used from its next request"
+            )
+    print(f"tau={chosen:.2f} previous_tau={current.tau:.2f} targets={len(outcomes)}")
     return 0

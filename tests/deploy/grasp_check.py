@@ -37,6 +37,7 @@ class GraspCheck:
         "distill_call",
         "alignment",
         "optimisation",
+        "transport",
         "total",
     )
 

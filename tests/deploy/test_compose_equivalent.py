@@ -6,7 +6,7 @@ ones Docker itself makes: the router's name `zenoh:7447` becomes a free loopback
 mount target (`/data`, `/certs`) becomes a temporary directory, and zenohd becomes the
 embedded zenoh-python router (the same config file, without the REST plugin, which
 zenoh-python does not have). Then every service's health check runs, and requests cross:
-health, ping, the HTTP examples of docs/deployment.md, and a demo recorded in simulation
+health, ping, the HTTP examples of the README, and a demo recorded in simulation
 followed by a `grasp` for a novel object (into the demo store on the temporary `/data`).
 """
 
@@ -53,7 +53,7 @@ from test_static import (
 pytestmark = pytest.mark.slow
 
 VENV_BIN = Path(sys.executable).parent
-DOCS = REPO / "docs" / "deployment.md"
+README = REPO / "README.md"  # its checked block of HTTP requests
 ROUTER_HOST_PORT = "zenoh:7447"
 HEALTHY_WITHIN_S = 90.0
 PING_BYTES = 64 * 1024
@@ -201,7 +201,7 @@ def requests_through_the_stack(client: Client) -> None:
     )
 
 
-# ---- the HTTP requests of docs/deployment.md, as the REST plugin would send them -----------
+# ---- the HTTP requests of the README, as the REST plugin would send them -------------------
 @dataclass
 class HttpExample:
     line: str
@@ -214,7 +214,7 @@ class HttpExample:
 
 
 def http_examples(text: str) -> list[HttpExample]:
-    """The `curl` lines in the docs' checked block (between the two marker comments)."""
+    """The `curl` lines in the README's checked block (between the two marker comments)."""
     block = text.split("<!-- http-examples: begin -->", 1)[1].split("<!-- http-examples: end -->")[
         0
     ]
@@ -306,7 +306,7 @@ def test_the_compose_stack_runs_its_health_checks_and_answers(processes: Compose
 
     with Client.connect(processes.client_settings(prefix)) as client:
         requests_through_the_stack(client)
-        examples = http_examples(DOCS.read_text())
+        examples = http_examples(README.read_text())
         assert len(examples) >= 4
         for example in examples:
             check_http_example(client.session, example, prefix)

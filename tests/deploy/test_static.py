@@ -1,4 +1,5 @@
-"""compose.yaml, compose.tls.yaml, the Dockerfile and the router configs, checked as data.
+"""compose.yaml, compose.tls.yaml, the Dockerfile and the router configs, checked as data
+(and scripts/setup.sh's system packages against the image's).
 
 No Docker engine exists on these machines, so nothing here builds or runs a container:
 the files are parsed and every promise docs/deployment.md makes about them is checked.
@@ -9,22 +10,29 @@ test_compose_equivalent.py uses to run the same environment without Docker.
 from __future__ import annotations
 
 import ast
+import copy
+import functools
+import importlib
+import inspect
 import json
 import re
 import shlex
 import tomllib
-from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
 import zenoh
-from lensdff.evaluator.config import TrialProtocol
-from lensdff.planner.optimize import PlannerConfig
-from lensdff.shared.config import ENV
+from lensdff.distill.service import DistillSettings
+from lensdff.evaluator.config import EvaluatorConfig
+from lensdff.perception.config import PerceptionConfig
+from lensdff.planner.service import planner_config_from_env
+from lensdff.shared.config import ENV, lensdff_home, runtime_settings
 from lensdff.shared.keys import SERVICES
+from lensdff.shared.sim.config import CACHE_ENV, CATALOGUES_ENV
 
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE = REPO / "compose.yaml"
@@ -38,6 +46,10 @@ ROUTER_SERVICE = "zenoh"
 ROUTER_ENDPOINT = "tcp/zenoh:7447"
 TLS_ROUTER_ENDPOINT = "tls/zenoh:7447"
 GPU_PROFILE = "gpu"
+# What compose.yaml requires from the shell (`${VAR:?...}`), as a user sets it before any
+# compose command (docs/deployment.md). Only the image build reads it and nothing here
+# builds, so the value is a placeholder (.invalid: a name that never resolves).
+REQUIRED_SHELL_ENV = {"TORCH_INDEX_URL": "http://torch-cpu-index.invalid/simple"}
 
 
 # ---- compose files as data ------------------------------------------------------------------
@@ -69,8 +81,8 @@ def interpolate(value: Any, shell_env: Mapping[str, str]) -> Any:
             )
             if present:
                 return shell_env[name]
-            if op in (":?", "?"):
-                raise ValueError(f"compose needs {name}: {arg}")
+            if op in (":?", "?"):  # compose's own wording
+                raise ValueError(f"required variable {name} is missing a value: {arg}")
             return arg if op in (":-", "-") else ""
 
         return _INTERPOLATION.sub(substitute, value.replace("$$", "\0")).replace("\0", "$")
@@ -106,12 +118,19 @@ def _merge_service(base: dict[str, Any], override: dict[str, Any]) -> dict[str, 
     return merged
 
 
-def load_compose(*paths: Path, shell_env: Mapping[str, str] | None = None) -> dict[str, Any]:
-    """compose.yaml (plus override files, in order) as `docker compose config` would see it."""
+def load_compose(
+    *paths: Path,
+    shell_env: Mapping[str, str] | None = None,
+    required_env: Mapping[str, str] = REQUIRED_SHELL_ENV,
+) -> dict[str, Any]:
+    """compose.yaml (plus override files, in order) as `docker compose config` would see it,
+    run from a shell with `shell_env` set, over `required_env` (what the files require;
+    `required_env={}` for a shell without it, where compose stops: ValueError)."""
+    env = {**required_env, **(shell_env or {})}
     merged: dict[str, Any] = {}
     for path in paths:
         document = yaml.load(path.read_text(), Loader=_ComposeLoader)  # noqa: S506 (SafeLoader)
-        document = interpolate(document, shell_env or {})
+        document = interpolate(document, env)
         for section, value in document.items():
             if section == "services":
                 services = merged.setdefault("services", {})
@@ -208,33 +227,109 @@ def service_environment(
     return env
 
 
-# ---- what the code reads ------------------------------------------------------------------
-def variables_the_code_reads() -> set[str]:
-    """Every LENSDFF_* variable some config reads: the runtime's ENV table, the evaluator's
-    trial protocol (`LENSDFF_EVAL_<FIELD>`), the planner's scalar settings
-    (`LENSDFF_PLANNER_<FIELD>`, services/planner/service.py), and every literal
-    `LENSDFF_...` name in shared/ and services/ code (perception's LENSDFF_VL_BACKEND,
-    LENSDFF_DEVICE, ..., distill's LENSDFF_DATA_DIR, LENSDFF_DISTILL_BACKEND, ...)."""
-    names = {f"LENSDFF_{name}" for name in ENV}
-    names |= {"LENSDFF_EVAL_WORKERS"}
-    names |= {
-        f"LENSDFF_EVAL_{f.name.upper()}" for f in fields(TrialProtocol) if f.name != "buckets_s"
-    }
-    defaults = PlannerConfig()
-    names |= {
-        f"LENSDFF_PLANNER_{f.name.upper()}"
-        for f in fields(PlannerConfig)
-        if isinstance(getattr(defaults, f.name), (bool, int, float))
-    }
-    for source in [
-        *REPO.joinpath("shared").rglob("*.py"),
-        *REPO.joinpath("services").rglob("*.py"),
-    ]:
+# ---- what each service reads ---------------------------------------------------------------
+# The functions that build a process's settings from its environment (each takes `env=`):
+# the runtime's, which every process reads (shared/config.py: the Zenoh connection and
+# serving limits, and LENSDFF_HOME, the state directory of the services and of the
+# `lensdff` command line, which every container runs as its health check), and each
+# service's own.
+RUNTIME_SETTINGS: tuple[Callable[..., Any], ...] = (runtime_settings, lensdff_home)
+SERVICE_SETTINGS: dict[str, Callable[..., Any]] = {
+    "perception": PerceptionConfig.from_env,  # services/perception/config.py
+    "distill": DistillSettings.from_env,  # services/distill/service.py
+    "planner": planner_config_from_env,  # LENSDFF_PLANNER_<FIELD> of PlannerConfig
+    "evaluator": EvaluatorConfig.from_env,  # LENSDFF_EVAL_<FIELD>, LENSDFF_EVAL_WORKERS
+}
+# The object library's variables (shared/sim/config.py: user catalogues, their V-HACD cache),
+# read from the process environment by every service that loads the library.
+LIBRARY_VARIABLES = frozenset({CATALOGUES_ENV, CACHE_ENV})
+# Values a variable is probed with, alone: of two different ones, at least one differs
+# from any default (a count of 1 or 2, a flag on or off).
+PROBES = ("1", "2")
+
+
+class _RecordingEnv(Mapping[str, str]):
+    """An empty environment that notes every name looked up in it (get, [], in)."""
+
+    def __init__(self) -> None:
+        self.names: set[str] = set()
+
+    def __getitem__(self, name: str) -> str:
+        self.names.add(name)
+        raise KeyError(name)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(())
+
+    def __len__(self) -> int:
+        return 0
+
+
+def variables_read_by(settings: Callable[..., Any]) -> set[str]:
+    """The variables `settings(env=...)` reads, found by running it: each name it looks up
+    in an empty environment that, set alone, changes the settings built or is refused.
+    A name looked up and then ignored does not count (the evaluator's
+    LENSDFF_EVAL_BUCKETS_S, the planner's LENSDFF_PLANNER_<FIELD> of a nested config)."""
+    looked_up = _RecordingEnv()
+    default = settings(env=looked_up)
+    read = set()
+    for name in looked_up.names:
+        for probe in PROBES:
+            try:
+                changed = settings(env={name: probe}) != default
+            except Exception:  # noqa: BLE001 (refused: the value was parsed, so it is read)
+                changed = True
+            if changed:
+                read.add(name)
+                break
+    return read
+
+
+def loads_the_object_library(service: str) -> bool:
+    """Whether the code of `service` (services/<name>/) imports lensdff.shared.sim."""
+    for source in REPO.joinpath("services", service).rglob("*.py"):
         for node in ast.walk(ast.parse(source.read_text())):
-            if isinstance(node, ast.Constant) and isinstance(node.value, str):
-                if re.fullmatch(r"LENSDFF_[A-Z0-9_]+", node.value):
-                    names.add(node.value)
-    return names
+            if isinstance(node, ast.ImportFrom):  # `from x.y import z` names x.y.z
+                modules = [f"{node.module}.{alias.name}" for alias in node.names]
+            elif isinstance(node, ast.Import):
+                modules = [alias.name for alias in node.names]
+            else:
+                continue
+            if any(f"{module}.".startswith("lensdff.shared.sim.") for module in modules):
+                return True
+    return False
+
+
+@functools.cache
+def variables_service_reads(service: str) -> frozenset[str]:
+    """Every variable a process of `service` (a build target) reads: the runtime's, its own,
+    and the object library's where it loads the library."""
+    settings = (*RUNTIME_SETTINGS, SERVICE_SETTINGS[service])
+    read = frozenset().union(*map(variables_read_by, settings))
+    return read | LIBRARY_VARIABLES if loads_the_object_library(service) else read
+
+
+def _environment_names(service: dict[str, Any]) -> list[str]:
+    environment = service.get("environment", {})
+    if isinstance(environment, list):
+        return [item.split("=", 1)[0] for item in environment]
+    return list(environment)
+
+
+def unread_variables(compose: dict[str, Any], stages: dict[str, Stage]) -> list[str]:
+    """Each LENSDFF_* variable that a compose service, or the image of a service, sets and
+    that the service it runs does not read (a misspelling, or another service's setting)."""
+    problems = []
+    for name, service in client_services(compose).items():
+        target = service["build"]["target"]
+        for variable in _environment_names(service):
+            if variable.startswith("LENSDFF_") and variable not in variables_service_reads(target):
+                problems.append(f"compose service {name} sets {variable}, which {target} ignores")
+    for target in SERVICES:
+        for variable in image_environment(target, stages):
+            if variable.startswith("LENSDFF_") and variable not in variables_service_reads(target):
+                problems.append(f"the {target} image sets {variable}, which {target} ignores")
+    return problems
 
 
 def console_scripts() -> set[str]:
@@ -309,37 +404,66 @@ def test_every_command_is_an_installed_console_script(
         assert "entrypoint" not in service and "command" not in service, name
 
 
-def test_every_variable_compose_sets_is_read_by_the_services(
+def test_every_variable_compose_sets_is_read_by_its_service(
     compose: dict[str, Any], compose_tls: dict[str, Any], stages: dict[str, Stage]
 ) -> None:
-    read = variables_the_code_reads()
-    for document in (compose, compose_tls):
-        for name, service in client_services(document).items():
-            for variable in service["environment"]:
-                assert variable in read, f"{name} sets {variable}, which no config reads"
-    for target in SERVICES:
-        for variable in image_environment(target, stages):
-            if variable.startswith("LENSDFF_"):
-                assert variable in read, f"the image sets {variable}, which no config reads"
+    assert unread_variables(compose, stages) == []
+    assert unread_variables(compose_tls, stages) == []
 
 
-def test_the_check_of_variables_catches_a_misspelling() -> None:
-    read = variables_the_code_reads()
-    assert {"LENSDFF_ZENOH_CONNECT", "LENSDFF_EVAL_HOLD_DURATION_S", "LENSDFF_HOME"} <= read
-    # Each service's own settings (perception, distill, planner, evaluator).
+def test_the_check_of_variables_is_per_service(
+    compose: dict[str, Any], stages: dict[str, Stage]
+) -> None:
+    # Perception's device on the planner, a misspelling on the evaluator: both refused.
+    changed = copy.deepcopy(compose)
+    changed["services"]["planner"]["environment"]["LENSDFF_DEVICE"] = "cuda"
+    changed["services"]["evaluator"]["environment"]["LENSDFF_EVAL_HOLD_S"] = "2"
+    assert unread_variables(changed, stages) == [
+        "compose service planner sets LENSDFF_DEVICE, which planner ignores",
+        "compose service evaluator sets LENSDFF_EVAL_HOLD_S, which evaluator ignores",
+    ]
+    # The same variable where it belongs passes: the gpu profile's perception sets it.
+    assert compose["services"]["perception-gpu"]["environment"]["LENSDFF_DEVICE"] == "cuda"
+    # And in the image: a stage's ENV counts for that stage's service only.
+    changed_stages = copy.deepcopy(stages)
+    changed_stages["planner"].instructions.append(("ENV", "LENSDFF_DISTILL_BACKEND=embedded"))
+    assert unread_variables(compose, changed_stages) == [
+        "the planner image sets LENSDFF_DISTILL_BACKEND, which planner ignores"
+    ]
+
+
+def test_each_service_reads_the_runtimes_variables_and_its_own() -> None:
+    runtime = {f"LENSDFF_{name}" for name in ENV} | {"LENSDFF_HOME"}
+    assert set().union(*map(variables_read_by, RUNTIME_SETTINGS)) == runtime
+    # The object library's variables: perception and the evaluator load the library.
+    assert {name for name in SERVICES if LIBRARY_VARIABLES <= variables_service_reads(name)} == {
+        "perception",
+        "evaluator",
+    }
+    own = {name: variables_service_reads(name) - runtime - LIBRARY_VARIABLES for name in SERVICES}
     assert {
         "LENSDFF_VL_BACKEND",
         "LENSDFF_VL_WEIGHTS",
         "LENSDFF_DEVICE",
         "LENSDFF_SEGMENTER",
         "LENSDFF_SELECT_THRESHOLD",
-        "LENSDFF_DATA_DIR",
-        "LENSDFF_DISTILL_BACKEND",
-        "LENSDFF_PLANNER_ITERATIONS",
-        "LENSDFF_PLANNER_USE_COLLISION",
-        "LENSDFF_EVAL_WORKERS",
-    } <= read
-    assert "LENSDFF_ZENOH_CONECT" not in read and "LENSDFF_EVAL_HOLD_S" not in read
+        "LENSDFF_CATEGORY_CHECK",
+    } == own["perception"]
+    assert {"LENSDFF_DATA_DIR", "LENSDFF_DISTILL_BACKEND", "LENSDFF_DISTILL_RETRIEVAL"} == own[
+        "distill"
+    ]
+    assert {"LENSDFF_PLANNER_ITERATIONS", "LENSDFF_PLANNER_USE_COLLISION"} <= own["planner"]
+    assert all(name.startswith("LENSDFF_PLANNER_") for name in own["planner"])
+    assert "LENSDFF_PLANNER_FEATURES" not in own["planner"]  # a nested config: ignored
+    assert {"LENSDFF_EVAL_WORKERS", "LENSDFF_EVAL_HOLD_DURATION_S"} <= own["evaluator"]
+    assert all(name.startswith("LENSDFF_EVAL_") for name in own["evaluator"])
+    assert "LENSDFF_EVAL_BUCKETS_S" not in own["evaluator"]  # looked up, then ignored
+    # Each of these is what the service's code builds its settings with.
+    for name, settings in SERVICE_SETTINGS.items():
+        source = inspect.getsource(importlib.import_module(f"lensdff.{name}.service"))
+        assert f"{settings.__qualname__}(" in source, name
+    runtime_source = inspect.getsource(importlib.import_module("lensdff.shared.runtime"))
+    assert "runtime_settings(" in runtime_source
 
 
 def test_the_demo_store_is_on_a_named_volume(
@@ -398,17 +522,58 @@ def test_dependencies_are_installed_before_the_source_is_copied(stages: dict[str
 def test_the_torch_build_is_chosen_by_a_build_argument(stages: dict[str, Stage]) -> None:
     args = {rest.split("=")[0]: rest for i, rest in stages["base"].instructions if i == "ARG"}
     assert args["TORCH_VARIANT"] == "TORCH_VARIANT=cpu"
-    assert args["TORCH_INDEX_URL"] == "TORCH_INDEX_URL="  # no default host
+    # No default host: empty means pip's default index, which compose refuses for the CPU
+    # images (next test).
+    assert args["TORCH_INDEX_URL"] == "TORCH_INDEX_URL="
     install = next(
         rest for i, rest in stages["base"].instructions if i == "RUN" and "torch==" in rest
     )
     assert '--index-url "${TORCH_INDEX_URL}"' in install and "torch.version.cuda" in install
 
 
-def test_open3d_system_libraries_are_installed(stages: dict[str, Stage]) -> None:
+def test_compose_refuses_to_build_cpu_images_without_a_torch_index() -> None:
+    # pip's default index serves a CUDA torch on x86_64 Linux, which the CPU images' variant
+    # check refuses only after the download: compose stops at once instead, for any command
+    # (it interpolates the whole file), naming the docs.
+    for shell_env in ({}, {"TORCH_INDEX_URL": ""}):
+        for files in ((COMPOSE,), (COMPOSE, COMPOSE_TLS)):
+            with pytest.raises(ValueError, match=r"TORCH_INDEX_URL .*docs/deployment\.md"):
+                load_compose(*files, shell_env=shell_env, required_env={})
+    index = "http://mirror.invalid/cpu"
+    compose = load_compose(COMPOSE, shell_env={"TORCH_INDEX_URL": index}, required_env={})
+    cpu = client_services(compose)
+    gpu = cpu.pop("perception-gpu")["build"]["args"]
+    assert set(cpu) == set(SERVICES)
+    for name, service in cpu.items():
+        assert service["build"]["args"] == {"TORCH_VARIANT": "cpu", "TORCH_INDEX_URL": index}, name
+    # The gpu profile's index may stay empty: pip's default index serves a CUDA build there,
+    # which its variant check accepts; a required one would stop CPU-only commands too.
+    assert gpu == {"TORCH_VARIANT": "cuda", "TORCH_INDEX_URL": ""}
+    with_cuda = load_compose(
+        COMPOSE, shell_env={"TORCH_INDEX_URL": index, "TORCH_CUDA_INDEX_URL": "cu"}, required_env={}
+    )
+    assert with_cuda["services"]["perception-gpu"]["build"]["args"]["TORCH_INDEX_URL"] == "cu"
+
+
+def apt_packages(stages: dict[str, Stage]) -> set[str]:
+    """The packages the image's `apt-get install` names."""
     apt = next(rest for i, rest in stages["base"].instructions if i == "RUN" and "apt-get" in rest)
-    for package in ("libusb-1.0-0", "libgl1", "libegl1", "libgomp1"):
-        assert package in apt.split()
+    install = next(step for step in apt.split("&&") if "apt-get install" in step)
+    words = install.split()
+    return {w for w in words[words.index("install") + 1 :] if not w.startswith("-")}
+
+
+def test_open3d_system_libraries_are_installed(stages: dict[str, Stage]) -> None:
+    assert {"libusb-1.0-0", "libgl1", "libegl1", "libudev1", "libgomp1"} <= apt_packages(stages)
+
+
+def test_setup_checks_for_the_images_system_libraries(stages: dict[str, Stage]) -> None:
+    # scripts/setup.sh installs on a host what the image installs (libx11-6, which open3d
+    # links too, named there; the image gets it with libgl1).
+    setup = (REPO / "scripts" / "setup.sh").read_text()
+    listed = re.search(r"^system_debs=\(([^)]*)\)", setup, re.MULTILINE)
+    assert listed, "scripts/setup.sh lists its Debian packages in system_debs=(...)"
+    assert set(listed[1].split()) == apt_packages(stages) | {"libx11-6"}
 
 
 def test_no_package_registry_host_is_named() -> None:
@@ -463,5 +628,11 @@ def test_interpolation_follows_compose() -> None:
     assert (
         interpolate("${SET:-d}/${EMPTY:-d}/${EMPTY-d}/${UNSET-d}/${UNSET}/$$", env) == "x/d//d//$"
     )
+    # Required: `:?` refuses unset and empty, `?` unset only; a set value passes through.
+    assert interpolate("${SET:?give it, see a.md}/${SET?m}/${EMPTY?m}", env) == "x/x/"
+    for text, name in (("${UNSET:?give it}", "UNSET"), ("${EMPTY:?give it}", "EMPTY")):
+        message = f"^required variable {name} is missing a value: give it$"
+        with pytest.raises(ValueError, match=message):
+            interpolate(text, env)
     with pytest.raises(ValueError, match="UNSET"):
-        interpolate("${UNSET:?give it}", env)
+        interpolate("${UNSET?give it}", env)

@@ -84,6 +84,44 @@ def test_tau_keys_of_backend_families() -> None:
     assert tau_key("embedded-minilm-v1@1a2b3c4d") == "embedded-minilm-v1"
 
 
+def test_tau_is_read_and_set_through_the_service(tmp_path: Path) -> None:
+    """`lensdff tune tau` sets the threshold through the `tau` verb, so it reaches a
+    distill on another host; the next `field` request and a restarted service use it."""
+    backend = "embedded-minilm-v1@44444444"
+    service = DistillService(RuntimeSettings(), DistillSettings(tmp_path))
+    default = service.tau_verb(m.TauRequest(backend=backend))
+    assert (default.backend, default.tuned) == ("embedded-minilm-v1", False)
+    assert default.tau == service.config.tau_for("embedded-minilm-v1")
+    stored = service.tau_verb(m.TauRequest(backend=backend, tau=0.4))
+    assert (stored.backend, stored.tau, stored.tuned) == ("embedded-minilm-v1", 0.4, True)
+    rng = np.random.default_rng(4)
+    _add(service, backend, rng)
+    request = m.FieldRequest(
+        primitive="tripod",
+        backend=backend,
+        test_views=[_cloud(rng)],
+        test_language_feature=_unit(rng),
+    )
+    assert service.field(request).tau == 0.4
+    restarted = DistillService(RuntimeSettings(), DistillSettings(tmp_path))
+    assert restarted.tau_verb(m.TauRequest(backend=backend)).tau == 0.4
+    clip = restarted.tau_verb(m.TauRequest(backend="clip:/weights/vit-b16"))
+    assert (clip.backend, clip.tau, clip.tuned) == ("clip", 0.63, False)  # the paper's
+    with pytest.raises(ValueError, match="less than or equal to 1"):
+        m.TauRequest(backend=backend, tau=1.5)
+    with pytest.raises(ValueError):
+        m.TauRequest(backend=backend, tau=float("nan"))
+
+
+def test_tau_of_another_backend_is_refused(tmp_path: Path) -> None:
+    service = DistillService(
+        RuntimeSettings(), DistillSettings(tmp_path, backend="embedded-minilm-v1@55555555")
+    )
+    with pytest.raises(BadRequestError, match="feature spaces differ"):
+        service.tau_verb(m.TauRequest(backend="clip:/weights/vit-b16", tau=0.5))
+    assert not (tmp_path / "tau.json").exists()
+
+
 def test_a_single_view_of_the_demo_can_be_used(service: DistillService) -> None:
     rng = np.random.default_rng(1)
     demo_id = _add(service, "embedded-minilm-v1@22222222", rng)

@@ -18,6 +18,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -44,10 +45,18 @@ FEATURE_DIM = 384  # the MiniLM backend's feature dimension (distill checks it)
 
 @dataclass(frozen=True)
 class FaultConfig:
-    caller_timeout_s: float = 6.0
+    caller_timeout_s: float = 6.0  # the demo adders' timeout (an add takes < 1 s)
+    # kill -9 mid-request: 3 callers on a service's 2 workers ask for `ping_work_s` of
+    # work each, so unkilled the last one (queued behind the two) would be answered after
+    # 2 x 4 s = 8 s, well inside their 15 s timeout: an error can only come from the kill.
+    kill_callers: int = 3
+    ping_work_s: float = 4.0
+    kill_caller_timeout_s: float = 15.0
     kill_after_s: float = 1.0
-    # A typed error may arrive this much after the caller's timeout (Zenoh's own timer).
-    timeout_slack_s: float = 0.7
+    # The lost reply is reported this soon after the kill (the query ends with no reply
+    # once the killed process's link closes: 0.01-0.06 s measured): before any ping could
+    # have been answered (`ping_work_s` - `kill_after_s` = 3 s), long before the timeout.
+    kill_detected_within_s: float = 2.0
     reconnect_within_s: float = 10.0
     demo_points: int = 3000  # synthetic demo size: ~2.4 MB of float16 features
 
@@ -105,8 +114,9 @@ def synthetic_demo(seed: int, points: int = CONFIG.demo_points) -> m.DemoAddRequ
     )
 
 
-def call_in_thread(call: Callable[[], object]) -> tuple[threading.Thread, dict[str, object]]:
-    outcome: dict[str, object] = {}
+def call_in_thread(call: Callable[[], object]) -> tuple[threading.Thread, dict[str, Any]]:
+    """Run `call` on a thread; its outcome gets the reply or typed error, and when."""
+    outcome: dict[str, Any] = {}
 
     def run() -> None:
         started = time.monotonic()
@@ -114,7 +124,8 @@ def call_in_thread(call: Callable[[], object]) -> tuple[threading.Thread, dict[s
             outcome["reply"] = call()
         except LensdffError as error:
             outcome["error"] = error
-        outcome["elapsed"] = time.monotonic() - started
+        finished = time.monotonic()
+        outcome["finished"], outcome["elapsed"] = finished, finished - started
 
     thread = threading.Thread(target=run)
     thread.start()
@@ -135,6 +146,56 @@ def wait_serving(client: Client, service: str, within_s: float) -> float:
 
 
 # ---- kill -9 ------------------------------------------------------------------------------
+SCENE_SEED = 2000  # the scene of tests/integration/test_pipeline_live.py
+SCENE_OBJECTS = ("soup can", "sugar box", "plum")
+
+
+def assert_own_verb_serves(client: Client, service: str) -> None:
+    """One of `service`'s own verbs (not health or ping), sent a valid request, answers
+    with a valid reply."""
+    if service == "evaluator":
+        made = client.request(
+            "evaluator",
+            "scene",
+            m.SceneRequest(seed=SCENE_SEED, objects=list(SCENE_OBJECTS)),
+            timeout_s=60,
+        )
+        assert isinstance(made, m.SceneReply)
+        assert {o.name for o in made.scene.objects} == set(SCENE_OBJECTS)
+    elif service == "perception":
+        scene = make_scene(SCENE_SEED, list(SCENE_OBJECTS), n_objects=3)
+        (view,) = observe(scene, test_views(scene, "soup can")[:1])
+        seen = client.request(
+            "perception",
+            "observe",
+            m.PerceiveRequest(observation=view, prompt="the soup can"),
+            timeout_s=60,
+        )
+        assert isinstance(seen, m.PerceiveReply)
+        can = next(o for o in scene.objects if o.name == "soup can")
+        centre = seen.cloud.points_world.mean(axis=0)
+        assert np.linalg.norm(centre[:2] - can.T_world_object[:2, 3]) < 0.05
+        assert seen.cloud.features.shape[1] == FEATURE_DIM and seen.mask.sum() > 100
+    elif service == "distill":
+        listed = client.request("distill", "demos/list", m.DemoListRequest(), timeout_s=30)
+        assert isinstance(listed, m.DemoList)
+    elif service == "planner":
+        sampled = client.request(
+            "planner",
+            "sample",
+            m.SampleRequest(
+                primitive="tripod",
+                points_world=np.random.default_rng(0).normal(0, 0.03, (200, 3)).astype(np.float32),
+                num_grasps=4,
+            ),
+            timeout_s=60,
+        )
+        assert isinstance(sampled, m.GraspReply) and len(sampled.grasps) == 4
+        assert all(g.primitive == "tripod" for g in sampled.grasps)
+    else:
+        raise AssertionError(f"no own-verb check for {service}")
+
+
 @pytest.mark.parametrize("service", SERVICES)
 def test_kill_9_mid_request_gives_typed_errors_and_restart_serves(
     faults_stack: LocalStack, faults_client: Client, service: str
@@ -144,19 +205,27 @@ def test_kill_9_mid_request_gives_typed_errors_and_restart_serves(
             lambda: faults_client.request(
                 service,
                 "ping",
-                m.PingRequest(delay_s=10.0),
-                timeout_s=CONFIG.caller_timeout_s,
+                m.PingRequest(delay_s=CONFIG.ping_work_s),
+                timeout_s=CONFIG.kill_caller_timeout_s,
             )
         )
-        for _ in range(3)
+        for _ in range(CONFIG.kill_callers)
     ]
     time.sleep(CONFIG.kill_after_s)
+    killed_at = time.monotonic()
     faults_stack.kill(service)
     for thread, outcome in callers:
-        thread.join(timeout=CONFIG.caller_timeout_s + 5)
+        thread.join(timeout=CONFIG.kill_caller_timeout_s + 5)
         assert not thread.is_alive(), f"a caller of {service} hung"
-        assert isinstance(outcome.get("error"), (UnavailableError, RequestTimeoutError)), outcome
-        assert outcome["elapsed"] <= CONFIG.caller_timeout_s + CONFIG.timeout_slack_s
+        error = outcome.get("error")
+        # The lost reply is a typed `unavailable` (not `busy`, not `timeout`, not a reply) ...
+        assert isinstance(error, UnavailableError) and not isinstance(error, BusyError), outcome
+        assert error.code == "unavailable", outcome
+        assert f"no {service} service answered" in error.message, outcome
+        # ... that comes after the kill, because of it, and long before the timeout.
+        after_kill_s = outcome["finished"] - killed_at
+        print(f"{service}: {error.code} {after_kill_s:.3f} s after the kill")
+        assert 0 <= after_kill_s <= CONFIG.kill_detected_within_s, outcome
     with pytest.raises(UnavailableError):
         faults_client.request(service, "health", timeout_s=3)
     faults_stack.start(service)
@@ -167,6 +236,7 @@ def test_kill_9_mid_request_gives_typed_errors_and_restart_serves(
         service, "ping", m.PingRequest(payload=np.arange(5, dtype=np.uint8))
     )
     assert isinstance(reply, m.PingReply) and reply.payload.tolist() == [0, 1, 2, 3, 4]
+    assert_own_verb_serves(faults_client, service)
 
 
 def test_distill_killed_during_adds_keeps_every_acknowledged_demo(

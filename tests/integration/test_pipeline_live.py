@@ -102,8 +102,13 @@ def test_record_demo_then_grasp_a_novel_object(client: Client) -> None:
     assert len(reply.grasps) == 4 and reply.demo_id is not None and reply.view_index is not None
     energies = [g.energy for g in reply.grasps]
     assert energies == sorted(energies)
-    for stage in ("perception", "alignment", "optimisation", "total"):
+    for stage in ("perception", "alignment", "optimisation", "transport", "total"):
         assert stage in reply.timings_s
+    timings = reply.timings_s
+    assert timings["transport"] == timings["perception_transport"] + timings["distill_transport"]
+    # The calls' time on the wire lies within the calls, beside the services' own time.
+    assert 0 < timings["perception_transport"] <= timings["perception_call"] - timings["perception"]
+    assert 0 < timings["distill_transport"] < timings["distill_call"]
     evaluated = client.request(
         "evaluator",
         "evaluate",

@@ -292,3 +292,22 @@ def test_zenoh_query_with_no_reply_finishes(client: Client) -> None:
     )
     assert len([r for r in replies if r.ok]) == len(SERVICES)
     assert time.monotonic() - started < 4
+
+
+def test_pipeline_commands_use_the_stack_behind_a_named_router(stack: LocalStack) -> None:
+    """`lensdff run`/`benchmark`/`tune` with `--connect` work on that router's services
+    (a compose stack, other hosts) and leave them running; a router without them is a
+    typed error naming the missing service."""
+    from argparse import Namespace
+
+    from lensdff.shared.pipeline.main_job import pipeline_client
+
+    args = Namespace(zenoh_connect=stack.endpoint, prefix=stack.prefix, run_dir=None)
+    with pipeline_client(args) as remote:
+        tau = remote.request("distill", "tau", m.TauRequest(backend="embedded-minilm-v1@1"))
+        assert isinstance(tau, m.TauReply) and tau.backend == "embedded-minilm-v1"
+    assert all(p.alive() for p in stack.processes.values())  # not stopped
+    wrong = Namespace(zenoh_connect=stack.endpoint, prefix="no-such-stack", run_dir=None)
+    with pytest.raises(UnavailableError, match="no perception service answers through"):
+        with pipeline_client(wrong):
+            pass

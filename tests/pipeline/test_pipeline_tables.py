@@ -170,6 +170,31 @@ def test_findings_say_plainly_what_is_not_met() -> None:
     assert "NOT strictly ordered" in text
 
 
+def test_findings_judge_the_representation_ablation() -> None:
+    from lensdff.shared.pipeline.report import findings
+
+    def result(multiview: list[float], single: list[float]) -> BenchmarkResult:
+        return BenchmarkResult(
+            outcomes=[
+                _outcome("lensdff", 0, [3.0, 3.0, 0.0, 0.0]),
+                _outcome("lensdff_multiview", 0, multiview),
+                _outcome("lensdff_single_view_demo", 0, single),
+            ],
+            layouts=[0],
+            num_grasps=4,
+            wall_s=1.0,
+        )
+
+    ordered = "\n".join(findings(result([0.0] * 4, [3.0, 0.0, 0.0, 0.0])))
+    assert "Representation ablation (lensdff_multiview 0.0 %" in ordered
+    assert "paper 22.5 / 30 / 40.8 %): ordered as in the paper." in ordered
+    reversed_ = "\n".join(findings(result([3.0, 3.0, 3.0, 0.0], [3.0, 0.0, 0.0, 0.0])))
+    assert (  # only the step that fails is named
+        "NOT ordered as in the paper: lensdff_multiview 75.0 % is not below "
+        "lensdff_single_view_demo 25.0 %." in reversed_
+    )
+
+
 def test_figure_helpers_project_and_colour_consistently() -> None:
     from lensdff.shared.pipeline.figures import project, shared_pca_colours
 
