@@ -4,9 +4,10 @@
 
 - optimize: the paper's batch, 10 initial grasps x 300 iterations (`PAPER_ITERATIONS`;
   the service's own default is 150 iterations for 8 times the grasps), otherwise the
-  defaults (rank-one fields, KD-tree neighbours, FK table) on a 3,000-point test cloud
-  (a can of synthetic height-based scalars, D = 384), median wall time of `--repeats`
-  calls after one warm-up.
+  defaults (rank-one fields, KD-tree neighbours, FK table, the collision penalty against
+  the table at z = 0) on a 3,000-point test cloud (a can of synthetic height-based
+  scalars, D = 384), median wall time of `--repeats` calls after one warm-up; and the
+  same without the collision penalty (the paper's energy).
 - optimize on raw features (the `none` ablation's path): the same can with full-rank
   D = 384 features (the rank-one ones plus noise), same defaults, median of `--repeats`.
 - dense baseline (as SparseDFF): every cloud point weighted by inverse distance for every
@@ -19,7 +20,8 @@
 
 The last line is machine-readable: `optimize_s_median=... dense_s_median=...
 speedup_vs_dense=... held3s_optimized=... held3s_sampler=...` (without the two held3s
-fields under `--no-sim`); the line before it `optimize_raw_s_median=...`.
+fields under `--no-sim`); the line before it `optimize_raw_s_median=...
+optimize_no_collision_s_median=...`.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import argparse
 import os
 import statistics
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -176,6 +179,7 @@ def measurements(repeats: int, dense_iterations: int) -> dict[str, float]:
     field, demo = can_field(), can_wrap_demo()
     config = PlannerConfig(n_init=10, iterations=PAPER_ITERATIONS)
     times = time_optimize(field, demo, config, repeats)
+    paper_times = time_optimize(field, demo, replace(config, use_collision=False), repeats)
     raw_times = time_optimize(raw_feature_field(field), demo, config, repeats)
     threads = torch.get_num_threads()
     torch.set_num_threads(config.torch_threads or threads)  # same threads as optimize
@@ -192,6 +196,11 @@ def measurements(repeats: int, dense_iterations: int) -> dict[str, float]:
         + " s"
     )
     print(
+        f"optimize ({batch}, rank-one, without the collision penalty: the paper's energy): "
+        + ", ".join(f"{t:.3f}" for t in paper_times)
+        + " s"
+    )
+    print(
         f"optimize ({batch}, raw D={FEATURE_DIM} features): "
         + ", ".join(f"{t:.3f}" for t in raw_times)
         + " s"
@@ -202,7 +211,10 @@ def measurements(repeats: int, dense_iterations: int) -> dict[str, float]:
         f"neighbour search (every {config.features.refresh_every} iterations, k="
         f"{config.features.k}): {search:.3f} s of {whole:.3f} s ({100 * search / whole:.1f} %)"
     )
-    print(f"optimize_raw_s_median={statistics.median(raw_times):.3f}")
+    print(
+        f"optimize_raw_s_median={statistics.median(raw_times):.3f} "
+        f"optimize_no_collision_s_median={statistics.median(paper_times):.3f}"
+    )
     return {
         "optimize_s_median": optimize_s,
         "dense_s_median": dense_s,

@@ -9,7 +9,7 @@
 #                    index of PyTorch, or a mirror of one (docs/deployment.md).
 #
 # Layer order keeps rebuilds fast: system packages, torch, the other dependencies (from
-# pyproject.toml alone), and only then the source.
+# pyproject.toml and the pinned versions of scripts/constraints.txt), and only then the source.
 ARG PYTHON_VERSION=3.11
 FROM python:${PYTHON_VERSION}-slim AS base
 # open3d 0.20 links libGL, libEGL, libX11 (via libgl1), libudev and libusb; torch needs libgomp.
@@ -36,8 +36,9 @@ sys.exit(0 if ok else f'TORCH_VARIANT={want} but the index served torch {torch._
 (cuda {cuda}): set TORCH_INDEX_URL to a {want} wheel index')"
 
 COPY pyproject.toml README.md ./
+COPY scripts/constraints.txt ./scripts/constraints.txt
 RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt \
-    && pip install --no-cache-dir -r /tmp/requirements.txt \
+    && pip install --no-cache-dir -c scripts/constraints.txt -r /tmp/requirements.txt \
     && rm /tmp/requirements.txt
 
 COPY shared ./shared

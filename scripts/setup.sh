@@ -41,7 +41,7 @@ if [ ! -x "$venv/bin/python" ]; then
 fi
 
 stamp="$venv/.lensdff-install-stamp"
-want="$(sha256sum "$repo_root/pyproject.toml" | cut -d' ' -f1)"
+want="$(cat "$repo_root/pyproject.toml" "$repo_root/scripts/constraints.txt" | sha256sum | cut -d' ' -f1)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     echo "[setup] installing lensdff and its dependencies into $venv (first run takes a few minutes)"
     pip_quiet() {  # this machine's pip config warns about every absent local index
@@ -51,7 +51,8 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     pip_quiet --upgrade pip "setuptools>=77"
     # torch first and pinned, so no dependency can pull a different (CUDA) build.
     pip_quiet "torch==2.13.0"
-    pip_quiet -e "$repo_root[dev]"
+    # The versions the documented figures were measured with (scripts/constraints.txt).
+    pip_quiet -c "$repo_root/scripts/constraints.txt" -e "$repo_root[dev]"
     echo "$want" > "$stamp"
 fi
 

@@ -325,6 +325,8 @@ class HandPoints:
             keep = (link_index != 0) | (points_link[:, 0] >= inner_face_x)
         palm = keep & (link_index == 0)
         finger = keep & (link_index != 0)
+        # Which of the hand model's points these are, in the order `world` returns them.
+        self.point_ids = torch.cat([torch.nonzero(palm)[:, 0], torch.nonzero(finger)[:, 0]])
         self.palm_points_base = points_link[palm]  # (P, 3), palm link frame = base frame
         self.finger_points_link = points_link[finger]  # (F, 3) in their links' frames
         self.finger_link_index = link_index[finger]  # (F,)
@@ -433,6 +435,10 @@ class _Problem:
         if config.use_collision:
             # The table penalty reads the whole hand, not only the feature points.
             self.clear_hand = HandPoints(replace(config, inner_side_only=False), primitive)
+            # The feature points are a subset of the whole hand's, posed the same way: pose
+            # the whole hand once per step and pick them out (`feature_of_whole`).
+            position = {int(i): k for k, i in enumerate(self.clear_hand.point_ids)}
+            self.feature_of_whole = torch.tensor([position[int(i)] for i in self.hand.point_ids])
             self.preshape_open_rad = config.preshape_open_rad_of(primitive)
             self.closing = torch.as_tensor(closing_direction(primitive), dtype=torch.float32)
             mapping = primitive_mapping(primitive)
@@ -474,7 +480,12 @@ class _Problem:
     def energies(self, refresh: bool) -> dict[str, torch.Tensor]:
         """Per-grasp energies (B,) each: e_feat, e_norm, e_collision, energy."""
         joints, T_world_palm = self.pose()
-        points = self.hand.world(self.command, joints, T_world_palm)  # (B, M, 3)
+        whole = None
+        if self.clear_hand is not None:
+            whole = self.clear_hand.world(self.command, joints, T_world_palm)  # (B, M', 3)
+            points = whole.index_select(1, self.feature_of_whole)  # (B, M, 3)
+        else:
+            points = self.hand.world(self.command, joints, T_world_palm)  # (B, M, 3)
         if refresh or self.index is None:
             self.refresh(points)
         if self.rank_one:
@@ -490,25 +501,25 @@ class _Problem:
         energy = e_feat + self.config.lambda_norm * e_norm
         e_collision = torch.zeros_like(e_feat)
         if self.config.use_collision:
-            e_collision = self.collision(joints, T_world_palm, refresh)
+            e_collision = self.collision(joints, T_world_palm, refresh, whole)
             energy = energy + self.config.collision_weight * e_collision
         return {"energy": energy, "e_feat": e_feat, "e_norm": e_norm, "e_collision": e_collision}
 
     def collision(
-        self, joints: torch.Tensor, T_world_palm: torch.Tensor, refresh: bool = True
+        self,
+        joints: torch.Tensor,
+        T_world_palm: torch.Tensor,
+        refresh: bool = True,
+        whole: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """joints (B, 15), T_world_palm (B, 4, 4) -> (B,) mean squared depth (units of
         collision_scale_m) of the whole hand, as optimised and in its pre-shape: below
         the table, and within `collision_margin_m` of other scene points (nearest ones
         searched again when `refresh`)."""
         assert self.clear_hand is not None
-        hand = torch.cat(
-            [
-                self.clear_hand.world(self.command, joints, T_world_palm),
-                self.preshape_points(joints, T_world_palm),
-            ],
-            dim=1,
-        )  # (B, 2 M', 3)
+        if whole is None:  # the whole hand at these joints (`energies` passes it in)
+            whole = self.clear_hand.world(self.command, joints, T_world_palm)
+        hand = torch.cat([whole, self.preshape_points(joints, T_world_palm)], dim=1)  # (B, 2 M', 3)
         depth = torch.zeros(hand.shape[:-1])
         if self.table_z is not None:
             depth = depth + torch.relu(self.table_z - hand[..., 2])
@@ -518,7 +529,10 @@ class _Problem:
                 # Only neighbours that can come within the margin before the next search
                 # matter; the bounded search skips the rest (found = index < S).
                 _, nearest = self.scene_tree.query(
-                    flat.numpy(), k=1, distance_upper_bound=4.0 * self.config.collision_margin_m
+                    flat.numpy(),
+                    k=1,
+                    distance_upper_bound=4.0 * self.config.collision_margin_m,
+                    workers=self.config.features.search_workers,
                 )
                 index = torch.from_numpy(np.asarray(nearest))
                 found = (index < len(self.scene_points_t))[:, None]

@@ -48,6 +48,9 @@ class FeatureConfig:
     # cKDTree approximate search: neighbours within (1 + search_eps) of the true k-th
     # distance are accepted; 0 is exact.
     search_eps: float = 0.0
+    # Processes' cores the search may use (cKDTree `workers`; -1: all): the queries are
+    # independent, so the result is the same for any count.
+    search_workers: int = -1
 
     def __post_init__(self) -> None:
         if self.k < 1 or self.refresh_every < 1:
@@ -178,7 +181,9 @@ class FieldReader:
     def neighbours(self, query_world: torch.Tensor) -> torch.Tensor:
         """(B, M, 3) -> (B, M, k) int64, the k nearest cloud points (not differentiable)."""
         flat = query_world.detach().reshape(-1, 3).cpu().numpy().astype(np.float64)
-        _, index = self.tree.query(flat, k=self.k, eps=self.config.search_eps)
+        _, index = self.tree.query(
+            flat, k=self.k, eps=self.config.search_eps, workers=self.config.search_workers
+        )
         index = np.asarray(index, dtype=np.int64).reshape(*query_world.shape[:-1], self.k)
         return torch.from_numpy(index)
 
