@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import statistics
 import sys
 import time
@@ -120,6 +121,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return render_grasp_main(argv[1:])
     args = build_parser().parse_args(argv)
     configure_logging("WARNING", "lensdff")
+    # SIGTERM (a `timeout`, a CI or job-runner kill) unwinds like Ctrl-C, so a local stack
+    # that a command started is stopped by its `finally` rather than left running.
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
         if args.command == "stack":
             return _stack(args)
@@ -154,6 +158,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 2
 
 
+def _exit_on_sigterm(signum: int, _frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
 def _stack(args: argparse.Namespace) -> int:
     run_dir = args.run_dir or default_run_dir()
     existing = LocalStack.load(run_dir)
@@ -171,7 +179,7 @@ def _stack(args: argparse.Namespace) -> int:
         started = time.monotonic()
         try:
             stack.up(timeout_s=args.timeout_s)
-        except LensdffError:
+        except BaseException:  # a failed start, Ctrl-C or SIGTERM: leave nothing running
             stack.down()
             raise
         print(f"stack up in {time.monotonic() - started:.1f} s; logs in {run_dir}")

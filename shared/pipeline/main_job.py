@@ -235,12 +235,15 @@ def pipeline_client(args: argparse.Namespace, *, keep_stack: bool = False) -> It
 
 def _stack_for(run_dir: Path) -> tuple[LocalStack, bool]:
     existing = LocalStack.load(run_dir)
-    if (
-        existing is not None
-        and existing.processes
-        and all(p.alive() for p in existing.processes.values())
-    ):
-        return existing, False
+    if existing is not None and existing.processes:
+        if all(p.alive() for p in existing.processes.values()):
+            return existing, False
+        # Part of an earlier stack died: stop the rest before starting a new one, or its
+        # survivors would be forgotten (stack.json is rewritten) and could answer beside
+        # the new stack's services under the same prefix.
+        dead = sorted(name for name, p in existing.processes.items() if not p.alive())
+        print(f"stopping what is left of the stack in {run_dir} ({', '.join(dead)} died)")
+        existing.down()
     # The default port unless something else holds it (another stack): then any free one.
     stack = LocalStack(run_dir=run_dir)
     if port_in_use(stack.port):
@@ -249,7 +252,7 @@ def _stack_for(run_dir: Path) -> tuple[LocalStack, bool]:
     started = time.monotonic()
     try:
         stack.up(timeout_s=300.0)
-    except LensdffError:
+    except BaseException:  # a failed start, Ctrl-C or SIGTERM: leave nothing running
         stack.down()
         raise
     print(f"stack up in {time.monotonic() - started:.1f} s; logs in {run_dir}", flush=True)
@@ -325,10 +328,23 @@ def run(args: argparse.Namespace, *, main_job: bool) -> int:
 
 
 def _command_line() -> str:
-    """How this process was started, as a user would type it."""
+    """How this process was started, as a user would type it, with the LENSDFF_*
+    settings of its environment that change what runs (the planner's, the evaluator's,
+    perception's and distill's; not where the state lives or how to reach the router)."""
     program = Path(sys.argv[0])
     head = ["lensdff"] if program.name == "lensdff" else ["python", str(program)]
-    return shlex.join([*head, *sys.argv[1:]])
+    settings = [
+        f"{name}={value}"
+        for name, value in sorted(os.environ.items())
+        if name.startswith("LENSDFF_") and name not in _NOT_REPRODUCED
+    ]
+    return shlex.join([*settings, *head, *sys.argv[1:]])
+
+
+# Where a run keeps its state and how it reaches the services: not part of what it measured.
+_NOT_REPRODUCED = frozenset(
+    {"LENSDFF_HOME", "LENSDFF_DATA_DIR", "LENSDFF_ZENOH_CONNECT", "LENSDFF_PREFIX"}
+)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -25,6 +25,7 @@ import json
 import math
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -329,3 +330,38 @@ def test_lensdff_run_writes_the_report_and_stops_its_stack(home: Path, tmp_path:
             fractions[key], bench["summary"][method][f"held_over_{bucket}s"], abs_tol=5e-4
         )
     assert int(summary_line["grasps"]) == len(targets)
+
+
+@pytest.mark.timeout(300)
+def test_sigterm_during_the_main_job_stops_the_stack_it_started(home: Path) -> None:
+    """A `timeout`, a CI or a job runner stopping `lensdff run` with SIGTERM leaves no
+    router or service behind: the signal unwinds the job like Ctrl-C."""
+    env = {**os.environ, "LENSDFF_HOME": str(home), "PYTHONUNBUFFERED": "1"}
+    env.pop("LENSDFF_DATA_DIR", None)
+    for name in RUNTIME_ENV:
+        env.pop(f"LENSDFF_{name}", None)
+    job = subprocess.Popen(
+        [*_lensdff(), "run", "--out", str(home / "report")],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        assert job.stdout is not None
+        for line in job.stdout:  # wait until the stack is up, then stop the job
+            if line.startswith("stack up in"):
+                break
+        else:
+            pytest.fail(f"`lensdff run` ended before its stack was up (exit {job.wait()})")
+        assert _processes_of(home), "the stack's processes carry this LENSDFF_HOME"
+        job.send_signal(signal.SIGTERM)
+        assert job.wait(timeout=60) == 128 + signal.SIGTERM
+        deadline = time.monotonic() + 15.0
+        while _processes_of(home) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not _processes_of(home), [p.cmdline() for p in _processes_of(home)]
+    finally:
+        if job.poll() is None:
+            job.kill()
+        _stop_what_is_left(home)

@@ -311,3 +311,28 @@ def test_pipeline_commands_use_the_stack_behind_a_named_router(stack: LocalStack
     with pytest.raises(UnavailableError, match="no perception service answers through"):
         with pipeline_client(wrong):
             pass
+
+
+def test_a_partly_dead_local_stack_is_stopped_before_a_new_one_starts(
+    tmp_path, monkeypatch
+) -> None:
+    """`lensdff run` finding a stack with a dead member stops its survivors first, so no
+    forgotten service answers beside the new stack's."""
+    from lensdff.shared.pipeline.main_job import _stack_for
+
+    monkeypatch.setenv("LENSDFF_HOME", str(tmp_path / "home"))
+    old = make_stack(tmp_path / "run", services=("distill",))
+    old.up(timeout_s=120)
+    old.save()
+    survivors = [p for name, p in old.processes.items() if name != "distill"]
+    old.kill("distill")
+    new, started_here = _stack_for(tmp_path / "run")
+    try:
+        assert started_here
+        assert survivors and not any(p.alive() for p in survivors)  # the old router too
+        assert all(p.alive() for p in new.processes.values())
+        with new.connect() as client:
+            assert isinstance(client.request("distill", "health"), m.Health)
+    finally:
+        new.down()
+        old.down()

@@ -210,3 +210,16 @@ def test_figure_helpers_project_and_colour_consistently() -> None:
     assert test_rgb.shape == (50, 3) and demo_rgb.shape == (30, 3)
     assert test_rgb.min() >= 0 and test_rgb.max() <= 1
     np.testing.assert_allclose(test_rgb[:5], demo_rgb[:5])
+
+
+def test_the_reproduce_line_carries_the_settings_that_change_the_run(monkeypatch) -> None:
+    from lensdff.shared.pipeline.main_job import _command_line
+
+    monkeypatch.setattr("sys.argv", ["/venv/bin/lensdff", "benchmark", "--layouts", "3-5"])
+    monkeypatch.setenv("LENSDFF_PLANNER_ITERATIONS", "5")
+    monkeypatch.setenv("LENSDFF_HOME", "/tmp/somewhere")
+    monkeypatch.setenv("LENSDFF_ZENOH_CONNECT", "tcp/10.0.0.2:7447")
+    line = _command_line()
+    assert line.startswith("LENSDFF_PLANNER_ITERATIONS=5 ")
+    assert line.endswith("lensdff benchmark --layouts 3-5")
+    assert "LENSDFF_HOME" not in line and "LENSDFF_ZENOH_CONNECT" not in line
