@@ -172,6 +172,16 @@ def add_demo_arguments(
     record.add_argument("--prompt", default=None, help='default: "a <object>"')
     record.add_argument("--scene-seed", type=int, default=1000)
     record.add_argument("--rounds", type=int, default=RecordSettings.max_rounds)
+    defaults = sub.add_parser(
+        "defaults",
+        parents=parents,
+        help="record the default demo set (docs/benchmark.md) that the store lacks",
+    )
+    defaults.add_argument(
+        "--retry-demos",
+        action="store_true",
+        help="search again the demo specs that found no holding grasp before",
+    )
     lst = sub.add_parser("list", parents=parents, help="stored demos")
     lst.add_argument("--primitive", choices=PRIMITIVES, default=None)
     lst.add_argument("--object", default=None)
@@ -219,6 +229,13 @@ def demo_main(args: argparse.Namespace) -> int:
                 progress=print,
             )
             print(f"recorded {summary.demo_id}")
+        elif args.demo_command == "defaults":
+            from lensdff.shared.pipeline.main_job import ensure_demos
+
+            # The cache of `lensdff run --full`: what is stored, and the specs that found
+            # no holding grasp before, are not searched again.
+            for note in ensure_demos(client, full=True, retry_failed=args.retry_demos):
+                print(note)
         elif args.demo_command == "list":
             listed = client.request(
                 "distill",

@@ -319,3 +319,47 @@ def test_grasp_command_evaluates_and_draws_the_best(stack: LocalStack, tmp_path)
     assert run.returncode == 0, run.stdout + run.stderr
     assert run.stdout.count("held ") == 3 and "optimisation" in run.stdout
     assert picture.stat().st_size > 5000
+
+
+def test_demo_defaults_records_what_the_store_lacks_and_keeps_the_cache(
+    stack: LocalStack, client: Client, tmp_path
+) -> None:
+    """`lensdff demo defaults` is the one command for the default demo set: it records the
+    specs the store lacks and skips the ones remembered as finding no holding grasp (here
+    every spec, so it records nothing and says so)."""
+    import inspect
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from lensdff.shared.pipeline import main_job
+    from lensdff.shared.pipeline.failures import FAILURES_FILE, failure_key
+    from lensdff.shared.pipeline.plan import demo_specs
+    from lensdff.shared.pipeline.record import RecordSettings
+
+    home = tmp_path / "home"
+    home.mkdir()
+    usable, backend = main_job.usable_demos(client)
+    stored = {(d.object_name, d.primitive, d.prompt) for d in usable}
+    timeout_s = inspect.signature(main_job.ensure_demos).parameters["timeout_s"].default
+    settings = RecordSettings(timeout_s=timeout_s)
+    remembered = {
+        failure_key(spec, scene.seed, str(backend), settings): "no holding grasp (test)"
+        for scene, spec in demo_specs()
+        if (spec.object_name, spec.primitive, spec.prompt) not in stored
+    }
+    (home / FAILURES_FILE).write_text(json.dumps(remembered))
+    script = Path(sys.executable).with_name("lensdff")
+    env = {
+        **os.environ,
+        "LENSDFF_HOME": str(home),
+        "LENSDFF_ZENOH_CONNECT": stack.endpoint,
+        "LENSDFF_PREFIX": stack.prefix,
+    }
+    run = subprocess.run(
+        [str(script), "demo", "defaults"], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert run.returncode == 0, run.stderr
+    assert f"skipped {len(remembered)} demo specs that found no holding grasp" in run.stdout
+    assert "nothing to record" in run.stdout
