@@ -8,8 +8,18 @@ an array table entry broken (dtype, shape, offset, length), NaN/inf array data, 
 oversize payload. Every answer must be a valid reply or a typed `bad_request`/`not_found`,
 within the timeout; afterwards every service still runs (same pid) and answers health.
 
-LENSDFF_FUZZ_CASES sets the total number of cases (default 210, ~10 per verb); the full
-run uses >= 2000. LENSDFF_FUZZ_REPORT names a JSON file for the outcome counts.
+Generated requests of four verbs never get past validation (`demos/add`, `field`,
+`evaluate`, evaluator `observe`: random backends, scenes, objects, demo ids), so for these
+most cases start instead from a real request, perturbed (`NEAR_VALID`; outcome names
+"near:..."): the backend the live perception reports, clouds it perceived, prompt
+features it embedded, the evaluator's scenes, demos the fixture stored, in-limit joints
+and palm poses near the object. Most of those are sent undamaged, so the code behind
+validation runs: each of these verbs must get some `ok` replies, and every ok reply to an
+undamaged request must fit the request (`check_reply`).
+
+LENSDFF_FUZZ_CASES sets the total number of cases, split evenly over the verbs (default
+210: 10 per verb, 230 cases); the full run uses >= 2000. LENSDFF_FUZZ_REPORT names a JSON
+file for the outcome counts.
 """
 
 from __future__ import annotations
@@ -28,17 +38,27 @@ from typing import Any
 import numpy as np
 import pytest
 from conftest import make_stack
+from grasps import can_wrap
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from lensdff.shared import codec
 from lensdff.shared import messages as m
 from lensdff.shared.client import Client
-from lensdff.shared.errors import LensdffError
+from lensdff.shared.errors import LensdffError, NotFoundError
 from lensdff.shared.keys import SERVICES
 from lensdff.shared.stack import LocalStack
 from lensdff.shared.verbs import VerbContract, contracts
-from strategies import MESSAGES, grasps, observations, sample_requests
+from strategies import (
+    MESSAGES,
+    grasps,
+    names,
+    observations,
+    primitives,
+    prompts,
+    rotations,
+    sample_requests,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -181,11 +201,310 @@ MUTATIONS = (
 )
 
 
+# ---- near-valid requests: real ones, perturbed ----------------------------------------
+# The four verbs whose generated requests never pass validation get requests built from
+# what the live stack really accepts (`Live`, gathered once by the `live` fixture). The
+# simplest draw of every choice below is the accepted one (hypothesis tries it first);
+# the other choices refuse or strain the request on purpose.
+DEMO_OBJECT = "soup can"  # scenes[0] holds it alone; tests/grasps.py wraps it
+LIVE_PROMPTS = ("the soup can", "a red soup can", "a mug", "the plum")
+DEMO_PRIMITIVES = ("cylindrical", "pinch")  # the fixture stores one demo of each
+NEAR_MAX_POINTS = 400  # per perturbed view: keeps payloads ~0.3 MB and answers quick
+
+
+@dataclass(frozen=True)
+class Live:
+    backend: str  # the vision-language backend the live perception reports
+    feature_dim: int
+    scenes: tuple[m.Scene, ...]  # scenes[0]: the demo object alone; scenes[1]: three objects
+    clouds: tuple[m.ObjectCloud, ...]  # the demo object as perception saw it in demo views
+    prompt_features: np.ndarray  # (len(LIVE_PROMPTS), D) text features of LIVE_PROMPTS
+    demos: tuple[m.DemoSummary, ...]  # stored by the fixture, one per DEMO_PRIMITIVES
+    joint_lower_rad: np.ndarray  # the hand's joint limits, (15,)
+    joint_upper_rad: np.ndarray
+
+
+def rare(draw: st.DrawFn, one_in: int) -> bool:
+    """True about once in `one_in` draws; False for the simplest draw."""
+    return draw(st.integers(0, one_in - 1)) == one_in - 1
+
+
+def rng_of(draw: st.DrawFn) -> np.random.Generator:
+    """Bulk random data comes from a drawn seed: cheap, and reproducible with the case."""
+    return np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+
+
+def unit_rows(x: np.ndarray) -> np.ndarray:
+    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-6)
+
+
 @st.composite
-def payloads(draw: st.DrawFn, service: str, verb: VerbContract) -> tuple[str, bytes]:
-    """(mutation name, payload) for one case of `service/verb`."""
+def near_clouds(draw: st.DrawFn, live: Live, offset: np.ndarray) -> m.ObjectCloud:
+    """A perceived cloud: some of its points, jittered, moved by `offset`, features real,
+    noisy, random, scaled or zero, normals noisy or flipped."""
+    base = draw(st.sampled_from(live.clouds))
+    rng = rng_of(draw)
+    n = len(base.points_world)
+    size = min(n, draw(st.integers(1, NEAR_MAX_POINTS)) if rare(draw, 3) else NEAR_MAX_POINTS)
+    keep = np.sort(rng.choice(n, size=size, replace=False))
+    jitter = draw(st.sampled_from([0.0, 0.0005, 0.002, 0.01]))
+    points = base.points_world[keep] + offset + rng.normal(0.0, jitter, (size, 3))
+    normals = base.normals_world[keep].astype(np.float64)
+    normal_kind = draw(st.sampled_from(["real", "noisy", "flipped"]))
+    if normal_kind == "noisy":
+        normals = unit_rows(normals + rng.normal(0.0, 0.3, normals.shape))
+    elif normal_kind == "flipped":
+        normals = -normals
+    features = base.features[keep].astype(np.float32)
+    feature_kind = draw(st.sampled_from(["real", "noisy", "random", "scaled", "zero"]))
+    if feature_kind == "noisy":
+        features = unit_rows(features + rng.normal(0.0, 0.05, features.shape))
+    elif feature_kind == "random":
+        features = unit_rows(rng.normal(size=features.shape))
+    elif feature_kind == "scaled":
+        features = features * rng.uniform(0.01, 100.0)
+    elif feature_kind == "zero":
+        features = np.zeros_like(features)
+    colors = base.colors_rgb[keep]
+    if draw(st.booleans()):
+        colors = rng.integers(0, 256, (size, 3), dtype=np.uint8)
+    return m.ObjectCloud(
+        points_world=points.astype(np.float32),
+        normals_world=normals.astype(np.float32),
+        colors_rgb=colors,
+        features=features.astype(np.float16),
+    )
+
+
+@st.composite
+def near_language(draw: st.DrawFn, live: Live) -> np.ndarray:
+    """A prompt feature: a real one, noisy, or a random unit vector of the live dimension."""
+    rng = rng_of(draw)
+    kind = draw(st.sampled_from(["real", "noisy", "random"]))
+    if kind == "random":
+        return unit_rows(rng.normal(size=live.feature_dim)).astype(np.float32)
+    feature = live.prompt_features[draw(st.integers(0, len(LIVE_PROMPTS) - 1))]
+    if kind == "noisy":
+        feature = unit_rows(feature + rng.normal(0.0, 0.1, feature.shape))
+    return np.asarray(feature, np.float32)
+
+
+offsets = st.sampled_from([(0.0, 0.0, 0.0), (0.25, -0.1, 0.0), (0.0, 0.0, 0.3)]).map(np.array)
+
+
+@st.composite
+def near_grasps(
+    draw: st.DrawFn, live: Live, scene: m.Scene, target: str, primitive: str | None = None
+) -> m.Grasp:
+    """The hand-built can wrap moved a little, or a random palm pose 3-15 cm from the
+    target with random joints within the hand's limits."""
+    rng = rng_of(draw)
+    item = next((o for o in scene.objects if o.name == target), scene.objects[0])
+    if scene.objects[0].name == DEMO_OBJECT and not draw(st.booleans()):
+        offset = rng.uniform(-0.03, 0.03, 3) * draw(st.sampled_from([0.0, 1.0]))
+        grasp = can_wrap(scene, offset_world=offset)
+    else:
+        T_world_palm = np.eye(4)
+        T_world_palm[:3, :3] = draw(rotations())
+        direction = unit_rows(rng.normal(size=3))
+        centre = item.T_world_object[:3, 3] + np.array([0.0, 0.0, 0.05])
+        T_world_palm[:3, 3] = centre + direction * rng.uniform(0.03, 0.15)
+        low, high = live.joint_lower_rad, live.joint_upper_rad
+        pre = (
+            rng.uniform(low, high)
+            if draw(st.booleans())
+            else np.zeros(m.NUM_HAND_JOINTS).clip(low, high)
+        )
+        grasp = m.Grasp(
+            primitive=draw(primitives),
+            T_world_palm=T_world_palm,
+            joints_pre_rad=pre,
+            joints_target_rad=rng.uniform(low, high),
+        )
+    if primitive is not None:
+        grasp = grasp.model_copy(update={"primitive": primitive})
+    return grasp
+
+
+@st.composite
+def near_scenes(draw: st.DrawFn, live: Live) -> m.Scene:
+    """A real scene; or its objects moved and turned a little, its ids or its physics
+    changed, its table raised (the objects then sink into it)."""
+    scene = draw(st.sampled_from(live.scenes))
+    rng = rng_of(draw)
+    kind = draw(st.sampled_from(["real", "moved", "renamed", "physics", "table"]))
+    if kind == "moved":
+        objects = []
+        for item in scene.objects:
+            T = item.T_world_object.copy()
+            yaw = rng.uniform(-0.3, 0.3)
+            c, s = math.cos(yaw), math.sin(yaw)
+            T[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ T[:3, :3]
+            T[:3, 3] += rng.uniform([-0.02, -0.02, 0.0], [0.02, 0.02, 0.02])
+            objects.append(item.model_copy(update={"T_world_object": T}))
+        return scene.model_copy(update={"objects": objects})
+    if kind == "renamed":
+        return scene.model_copy(
+            update={"scene_id": draw(names), "seed": draw(st.integers(0, 2**31))}
+        )
+    if kind == "physics":
+        objects = [
+            item.model_copy(
+                update={
+                    "mass_kg": draw(st.floats(0.001, 100)),
+                    "friction": draw(st.floats(0.01, 10)),
+                    "seed": draw(st.integers(0, 2**31)),
+                }
+            )
+            for item in scene.objects
+        ]
+        return scene.model_copy(update={"objects": objects})
+    if kind == "table":
+        return scene.model_copy(update={"table_height_m": draw(st.floats(0, 0.1))})
+    return scene
+
+
+@st.composite
+def near_demo_adds(draw: st.DrawFn, live: Live) -> m.DemoAddRequest:
+    primitive = draw(st.sampled_from(m.PRIMITIVES))
+    offset = draw(offsets)
+    grasp = draw(near_grasps(live, live.scenes[0], DEMO_OBJECT, primitive))
+    T_world_palm = grasp.T_world_palm.copy()
+    T_world_palm[:3, 3] += offset  # the views are moved by it too
+    grasp = grasp.model_copy(update={"T_world_palm": T_world_palm})
+    if rare(draw, 8):
+        grasp = grasp.model_copy(update={"primitive": draw(primitives)})  # may disagree
+    return m.DemoAddRequest(
+        object_name=DEMO_OBJECT if not rare(draw, 4) else draw(names),
+        prompt=draw(st.sampled_from(LIVE_PROMPTS) | prompts),
+        primitive=primitive,
+        backend=live.backend if not rare(draw, 16) else draw(names),
+        language_feature=draw(near_language(live)),
+        views=draw(st.lists(near_clouds(live, offset), min_size=1, max_size=3)),
+        grasp=grasp,
+        voxel_m=draw(st.none() | st.floats(0.001, 0.1)),
+    )
+
+
+@st.composite
+def near_fields(draw: st.DrawFn, live: Live) -> m.FieldRequest:
+    demo = draw(st.sampled_from(live.demos))
+    offset = draw(offsets)
+    return m.FieldRequest(
+        primitive=demo.primitive if not rare(draw, 8) else draw(primitives),
+        backend=live.backend if not rare(draw, 16) else draw(names),
+        test_views=draw(st.lists(near_clouds(live, offset), min_size=1, max_size=2)),
+        test_language_feature=draw(near_language(live)),
+        mode=draw(st.sampled_from(("lensdff", "enhance", "none"))),
+        demo_id=draw(st.sampled_from([None, demo.demo_id])) if not rare(draw, 8) else draw(names),
+        retrieval=draw(st.none() | st.sampled_from(m.RETRIEVAL_RULES)),
+        voxel_m=draw(st.none() | st.floats(0.001, 0.1)),
+        tau=draw(st.none() | st.floats(-1, 1)),
+        exclude_objects=[draw(st.sampled_from([DEMO_OBJECT, "plum"]))] if rare(draw, 8) else [],
+        demo_view=None if not rare(draw, 8) else draw(st.integers(0, 3)),
+    )
+
+
+@st.composite
+def near_evaluates(draw: st.DrawFn, live: Live) -> m.EvaluateRequest:
+    scene = draw(near_scenes(live))
+    in_scene = [item.name for item in scene.objects]
+    target = draw(st.sampled_from(in_scene)) if not rare(draw, 8) else draw(names)
+    return m.EvaluateRequest(
+        scene=scene,
+        target=target,
+        grasps=draw(st.lists(near_grasps(live, scene, target), min_size=1, max_size=2)),
+    )
+
+
+@st.composite
+def near_observes(draw: st.DrawFn, live: Live) -> m.ObserveRequest:
+    scene = draw(near_scenes(live))
+    in_scene = [item.name for item in scene.objects]
+    view_set = draw(st.sampled_from(["demo", "test"]))
+    target = draw(st.sampled_from(in_scene)) if not rare(draw, 8) else None
+    if rare(draw, 16):
+        target = draw(names)
+    return m.ObserveRequest(
+        scene=scene,
+        view_set=view_set,
+        target=target,
+        width=draw(st.integers(16, 64)),
+        height=draw(st.integers(16, 64)),
+        depth_noise=draw(st.booleans()),
+        noise_seed=draw(st.integers(0, 2**31)),
+    )
+
+
+NEAR_VALID: dict[str, Any] = {  # "service/verb" -> (Live -> strategy of requests)
+    "distill/demos/add": near_demo_adds,
+    "distill/field": near_fields,
+    "evaluator/evaluate": near_evaluates,
+    "evaluator/observe": near_observes,
+}
+
+
+def check_reply(request: m.Message, reply: m.Message) -> None:
+    """An ok reply to an undamaged request of the four verbs fits the request."""
+    if isinstance(request, m.DemoAddRequest):
+        assert isinstance(reply, m.DemoAddReply)
+        demo = reply.demo
+        assert (demo.backend, demo.primitive, demo.object_name) == (
+            request.backend,
+            request.primitive,
+            request.object_name,
+        )
+        assert demo.feature_dim == request.language_feature.shape[0]
+        assert demo.num_points is None or demo.num_points >= 1
+    elif isinstance(request, m.FieldRequest):
+        assert isinstance(reply, m.FieldReply)
+        assert (reply.demo.backend, reply.demo.primitive) == (request.backend, request.primitive)
+        if request.demo_id is not None:
+            assert reply.demo.demo_id == request.demo_id
+        else:
+            assert reply.demo.object_name not in request.exclude_objects
+        assert math.isfinite(reply.similarity) and -1.0 - 1e-5 <= reply.similarity <= 1.0 + 1e-5
+        if request.tau is not None:
+            assert reply.tau == pytest.approx(request.tau)
+        for field in (reply.demo_field, reply.test_field):
+            assert len(field.points_world) >= 1
+            for array in (field.points_world, field.scalars, field.direction, field.features):
+                assert array is None or np.all(np.isfinite(array))
+    elif isinstance(request, m.EvaluateRequest):
+        assert isinstance(reply, m.EvaluateReply)
+        assert len(reply.results) == len(request.grasps)
+    elif isinstance(request, m.ObserveRequest):
+        assert isinstance(reply, m.ObserveReply) and len(reply.observations) >= 1
+        for observation in reply.observations:
+            assert observation.rgb.shape == (request.height, request.width, 3)
+
+
+@st.composite
+def payloads(
+    draw: st.DrawFn,
+    service: str,
+    verb: VerbContract,
+    near: st.SearchStrategy[m.Message] | None = None,
+) -> tuple[str, bytes, m.Message]:
+    """(mutation name, payload, the request before damage) for one case of `service/verb`.
+
+    With `near` (a near-valid request strategy), three cases in four start from it, and
+    half of those are sent undamaged; their mutation names start with "near:"."""
+    if near is not None and draw(st.integers(0, 3)) > 0:
+        message = draw(near)
+        mutation = "valid" if draw(st.booleans()) else draw(st.sampled_from(MUTATIONS))
+        mutation, payload = damage(draw, service, verb, mutation, message)
+        return f"near:{mutation}", payload, message
     mutation = draw(st.sampled_from(MUTATIONS))
     message = draw(REQUESTS[verb.request])
+    mutation, payload = damage(draw, service, verb, mutation, message)
+    return mutation, payload, message
+
+
+def damage(
+    draw: st.DrawFn, service: str, verb: VerbContract, mutation: str, message: m.Message
+) -> tuple[str, bytes]:
+    """(the mutation applied, payload): `message` encoded, then damaged by `mutation`."""
     frame = codec.encode_frame(message)
     header, data = split_frame(frame)
     if mutation == "valid":
@@ -293,24 +612,108 @@ def fuzz_client(fuzz_stack: LocalStack) -> Iterator[Client]:
         yield connected
 
 
-def send(client: Client, service: str, verb: str, payload: bytes) -> tuple[str, float]:
-    """('ok' or the error code, seconds); a reply that fails to decode is 'internal'."""
+@pytest.fixture(scope="module")
+def live(fuzz_client: Client) -> Live:
+    """What the live stack accepts: perception's backend, two scenes of the evaluator (its
+    `make_scene`), the demo object perceived in two demo views, prompt features, and one
+    stored demo per DEMO_PRIMITIVES."""
+    # Here, not at the top: the hand package imports torch, which collection need not wait for.
+    from lensdff.shared.hand.params import JOINT_LOWER_RAD, JOINT_UPPER_RAD
+
+    health = fuzz_client.request("perception", "health", timeout_s=30)
+    assert isinstance(health, m.Health)
+    backend, dim = health.backends["vision_language"], int(health.backends["feature_dim"])
+    scenes = []
+    for seed, objects in ((3, [DEMO_OBJECT]), (2000, [DEMO_OBJECT, "sugar box", "plum"])):
+        made = fuzz_client.request(
+            "evaluator",
+            "scene",
+            m.SceneRequest(seed=seed, objects=objects, n_objects=len(objects)),
+            timeout_s=60,
+        )
+        assert isinstance(made, m.SceneReply)
+        scenes.append(made.scene)
+    observed = fuzz_client.request(
+        "evaluator",
+        "observe",
+        m.ObserveRequest(scene=scenes[0], view_set="demo", target=DEMO_OBJECT),
+        timeout_s=60,
+    )
+    assert isinstance(observed, m.ObserveReply)
+    clouds: list[m.ObjectCloud] = []
+    for view in observed.observations:
+        try:
+            perceived = fuzz_client.request(
+                "perception",
+                "observe",
+                m.PerceiveRequest(observation=view, prompt=LIVE_PROMPTS[0], voxel_m=0.003),
+                timeout_s=60,
+            )
+        except NotFoundError:
+            continue
+        assert isinstance(perceived, m.PerceiveReply) and perceived.backend == backend
+        clouds.append(perceived.cloud)
+        if len(clouds) == 2:
+            break
+    assert clouds, "perception found the demo object in none of its demo views"
+    text = fuzz_client.request(
+        "perception", "embed_text", m.TextRequest(prompts=list(LIVE_PROMPTS)), timeout_s=30
+    )
+    assert isinstance(text, m.TextFeatures) and text.features.shape == (len(LIVE_PROMPTS), dim)
+    demos = []
+    for primitive in DEMO_PRIMITIVES:
+        added = fuzz_client.request(
+            "distill",
+            "demos/add",
+            m.DemoAddRequest(
+                object_name=DEMO_OBJECT,
+                prompt=LIVE_PROMPTS[0],
+                primitive=primitive,
+                backend=backend,
+                language_feature=text.features[0],
+                views=clouds,
+                grasp=can_wrap(scenes[0]).model_copy(update={"primitive": primitive}),
+            ),
+            timeout_s=60,
+        )
+        assert isinstance(added, m.DemoAddReply)
+        demos.append(added.demo)
+    return Live(
+        backend,
+        dim,
+        tuple(scenes),
+        tuple(clouds),
+        text.features,
+        tuple(demos),
+        JOINT_LOWER_RAD,
+        JOINT_UPPER_RAD,
+    )
+
+
+def send(
+    client: Client, service: str, verb: str, payload: bytes
+) -> tuple[str, float, m.Message | None]:
+    """('ok' or the error code, seconds, the reply if ok); a reply that fails to decode is
+    'internal'."""
     started = time.monotonic()
+    reply = None
     try:
-        client.request_bytes(service, verb, payload, timeout_s=CONFIG.timeout_s)
+        reply = client.request_bytes(service, verb, payload, timeout_s=CONFIG.timeout_s)
         outcome = "ok"
     except LensdffError as error:
         outcome = error.code
         if outcome not in CONFIG.accepted_errors:
             FAILURES.append(f"{service}/{verb}: {error}"[:300])
-    return outcome, time.monotonic() - started
+    return outcome, time.monotonic() - started, reply
 
 
 @pytest.mark.parametrize(("service", "verb"), VERBS, ids=[f"{s}/{v.name}" for s, v in VERBS])
 def test_every_verb_answers_hostile_payloads_typed(
-    fuzz_stack: LocalStack, fuzz_client: Client, service: str, verb: VerbContract
+    fuzz_stack: LocalStack, fuzz_client: Client, live: Live, service: str, verb: VerbContract
 ) -> None:
     pid = fuzz_stack.processes[service].pid
+    name = f"{service}/{verb.name}"
+    near = NEAR_VALID[name](live) if name in NEAR_VALID else None
 
     @settings(
         max_examples=CASES_PER_VERB,
@@ -319,18 +722,25 @@ def test_every_verb_answers_hostile_payloads_typed(
         derandomize=True,
         suppress_health_check=list(HealthCheck),
     )
-    @given(case=payloads(service, verb))
-    def fuzz(case: tuple[str, bytes]) -> None:
-        mutation, payload = case
-        outcome, elapsed = send(fuzz_client, service, verb.name, payload)
-        OUTCOMES[f"{service}/{verb.name}"][f"{mutation}->{outcome}"] += 1
+    @given(case=payloads(service, verb, near))
+    def fuzz(case: tuple[str, bytes, m.Message]) -> None:
+        mutation, payload, request = case
+        outcome, elapsed, reply = send(fuzz_client, service, verb.name, payload)
+        OUTCOMES[name][f"{mutation}->{outcome}"] += 1
         assert outcome == "ok" or outcome in CONFIG.accepted_errors, (mutation, outcome)
         assert elapsed < CONFIG.timeout_s
-        if mutation == "oversize":
+        if mutation.removeprefix("near:") == "oversize":
             assert outcome == "bad_request"
+        if reply is not None and mutation.removeprefix("near:") == "valid":
+            check_reply(request, reply)
 
     fuzz()
     assert fuzz_stack.processes[service].alive() and fuzz_stack.processes[service].pid == pid
+    if near is not None:  # the near-valid requests reach the code behind validation
+        near_ok = sum(
+            n for k, n in OUTCOMES[name].items() if k.startswith("near:") and k.endswith("->ok")
+        )
+        assert near_ok > 0, dict(OUTCOMES[name])
     health = fuzz_client.request(service, "health", timeout_s=5)
     assert isinstance(health, m.Health) and health.pid == pid
 

@@ -307,7 +307,12 @@ def test_lensdff_run_writes_the_report_and_stops_its_stack(home: Path, tmp_path:
         assert _percent(cells[4]) <= held[0] and 0 <= _percent(cells[5]) <= 100
         assert int(cells[6]) == len(targets)
     if _lensdff()[0].endswith("lensdff"):
-        assert "Reproduce: `lensdff run --out" in report
+        # The command as typed, with the settings of this run that change what it measured.
+        (reproduce,) = [line for line in report.splitlines() if line.startswith("Reproduce: `")]
+        assert "lensdff run --out" in reproduce
+        for setting in ("LENSDFF_PLANNER_ITERATIONS=5", "LENSDFF_PLANNER_INITIAL_PER_GRASP=1"):
+            assert setting in reproduce, reproduce
+        assert "LENSDFF_HOME" not in reproduce
     page = (out / "index.html").read_text()
     assert all(f'src="{name}"' in page for name in pictures)
 
