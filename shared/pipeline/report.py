@@ -221,13 +221,10 @@ def findings(result: BenchmarkResult) -> list[str]:
             )
     ladder = [m for m in ("none", "enhance", "lensdff") if m in held]
     if len(ladder) == 3:
-        ordered = held["none"] < held["enhance"] < held["lensdff"]
-        figures = ", ".join(f"{m} {100 * held[m]:.1f} %" for m in ladder)
+        head, unordered = _ablation(held, "Alignment ablation", ladder)
         lines.append(
-            f"Alignment ablation ({figures}; paper "
-            + " / ".join(f"{100 * PAPER_HELD3S[m]:g}" for m in ladder)
-            + " %): "
-            + ("ordered as in the paper." if ordered else "NOT strictly ordered as in the paper.")
+            head
+            + ("NOT strictly ordered as in the paper." if unordered else "ordered as in the paper.")
         )
     clear = {m: result.fraction_clear(m) for m in result.methods()}
     if "lensdff" in clear:
@@ -241,22 +238,18 @@ def findings(result: BenchmarkResult) -> list[str]:
     # above single-view demo + single-view test, above multi-view demo + multi-view test.
     views = [m for m in ("lensdff_multiview", "lensdff_single_view_demo", "lensdff") if m in held]
     if len(views) == 3:
-        ordered = held["lensdff_multiview"] < held["lensdff_single_view_demo"] < held["lensdff"]
-        figures = ", ".join(f"{m} {100 * held[m]:.1f} %" for m in views)
+        head, unordered = _ablation(held, "Representation ablation", views)
         lines.append(
-            f"Representation ablation ({figures}; paper "
-            + " / ".join(f"{100 * PAPER_HELD3S[m]:g}" for m in views)
-            + " %): "
+            head
             + (
-                "ordered as in the paper."
-                if ordered
-                else "NOT ordered as in the paper: "
+                "NOT ordered as in the paper: "
                 + "; ".join(
                     f"{low} {100 * held[low]:.1f} % is not below {high} {100 * held[high]:.1f} %"
-                    for low, high in pairwise(views)
-                    if not held[low] < held[high]
+                    for low, high in unordered
                 )
                 + "."
+                if unordered
+                else "ordered as in the paper."
             )
         )
     for extra in (
@@ -270,6 +263,17 @@ def findings(result: BenchmarkResult) -> list[str]:
                 f"{extra}: {100 * held[extra]:.1f} % against lensdff {100 * held['lensdff']:.1f} %."
             )
     return lines
+
+
+def _ablation(
+    held: dict[str, float], title: str, steps: list[str]
+) -> tuple[str, list[tuple[str, str]]]:
+    """`steps`, in the paper's rising order -> "<title> (figures; paper ... %): " and the
+    neighbouring pairs that do not rise here."""
+    figures = ", ".join(f"{m} {100 * held[m]:.1f} %" for m in steps)
+    paper = " / ".join(f"{100 * PAPER_HELD3S[m]:g}" for m in steps)
+    unordered = [(low, high) for low, high in pairwise(steps) if not held[low] < held[high]]
+    return f"{title} ({figures}; paper {paper} %): ", unordered
 
 
 def write_report(

@@ -48,7 +48,7 @@ TLS_ROUTER_ENDPOINT = "tls/zenoh:7447"
 GPU_PROFILE = "gpu"
 # What compose.yaml requires from the shell (`${VAR:?...}`), as a user sets it before any
 # compose command (docs/deployment.md). Only the image build reads it and nothing here
-# builds, so the value is a placeholder (.invalid: a name that never resolves).
+# builds, so any value serves; this one names a host that never resolves (.invalid).
 REQUIRED_SHELL_ENV = {"TORCH_INDEX_URL": "http://torch-cpu-index.invalid/simple"}
 
 

@@ -180,20 +180,25 @@ def assert_own_verb_serves(client: Client, service: str) -> None:
         listed = client.request("distill", "demos/list", m.DemoListRequest(), timeout_s=30)
         assert isinstance(listed, m.DemoList)
     elif service == "planner":
-        sampled = client.request(
-            "planner",
-            "sample",
-            m.SampleRequest(
-                primitive="tripod",
-                points_world=np.random.default_rng(0).normal(0, 0.03, (200, 3)).astype(np.float32),
-                num_grasps=4,
-            ),
-            timeout_s=60,
-        )
+        sampled = _sample_tripod(client, timeout_s=60)
         assert isinstance(sampled, m.GraspReply) and len(sampled.grasps) == 4
         assert all(g.primitive == "tripod" for g in sampled.grasps)
     else:
         raise AssertionError(f"no own-verb check for {service}")
+
+
+def _sample_tripod(client: Client, timeout_s: float) -> m.Message:
+    """The planner's cheapest own verb: 4 tripod grasps sampled on a random blob."""
+    return client.request(
+        "planner",
+        "sample",
+        m.SampleRequest(
+            primitive="tripod",
+            points_world=np.random.default_rng(0).normal(0, 0.03, (200, 3)).astype(np.float32),
+            num_grasps=4,
+        ),
+        timeout_s=timeout_s,
+    )
 
 
 @pytest.mark.parametrize("service", SERVICES)
@@ -331,16 +336,7 @@ def test_hung_perception_makes_grasp_unavailable_in_time_and_planner_keeps_servi
         )
         time.sleep(1.0)
         # While grasp waits on perception, the planner's other verbs still answer.
-        sampled = faults_client.request(
-            "planner",
-            "sample",
-            m.SampleRequest(
-                primitive="tripod",
-                points_world=np.random.default_rng(0).normal(0, 0.03, (200, 3)).astype(np.float32),
-                num_grasps=4,
-            ),
-            timeout_s=20,
-        )
+        sampled = _sample_tripod(faults_client, timeout_s=20)
         assert isinstance(sampled, m.GraspReply) and len(sampled.grasps) == 4
         assert isinstance(faults_client.request("planner", "health", timeout_s=2), m.Health)
         grasp.join(timeout=timeout_s + 5)
