@@ -234,19 +234,24 @@ def opened_preshape(primitive: str, joints: np.ndarray, open_rad: float) -> np.n
 
 
 # ---- energies ---------------------------------------------------------------------------
-def rank_one_energy(
-    demo_scalars: torch.Tensor,
-    test_scalars: torch.Tensor,
-    demo_direction: torch.Tensor,
-    test_direction: torch.Tensor,
-) -> torch.Tensor:
-    """a (M,) demo scalars, b (B, M) test scalars, u_d, u_t (D,) -> E_feat (B,):
-    mean_j |a_j u_d - b_j u_t|^2 expanded on scalars."""
-    dd = demo_direction.dot(demo_direction)
-    tt = test_direction.dot(test_direction)
-    dt = demo_direction.dot(test_direction)
-    a = demo_scalars[None]
-    return (a.square() * dd + test_scalars.square() * tt - 2.0 * dt * a * test_scalars).mean(-1)
+class RankOneEnergy:
+    """E_feat of rank-one fields, mean_j |a_j u_d - b_j u_t|^2 expanded on scalars:
+    mean_j (a_j^2 |u_d|^2 + b_j^2 |u_t|^2 - 2 a_j b_j <u_d, u_t>), with what does not
+    depend on the candidate (a, u_d, u_t) folded once."""
+
+    def __init__(
+        self, demo_scalars: torch.Tensor, demo_direction: torch.Tensor, test_direction: torch.Tensor
+    ):
+        """a (M,) demo scalars, u_d, u_t (D,)."""
+        a = demo_scalars
+        self.demo_term = a.square() * demo_direction.dot(demo_direction)  # (M,)
+        self.cross = -2.0 * demo_direction.dot(test_direction) * a  # (M,)
+        self.test_square = float(test_direction.dot(test_direction))
+
+    def __call__(self, test_scalars: torch.Tensor) -> torch.Tensor:
+        """b (B, M) test scalars -> E_feat (B,)."""
+        b = test_scalars
+        return (self.demo_term + (self.test_square * b + self.cross) * b).mean(-1)
 
 
 def dense_energy(demo_features: torch.Tensor, test_features: torch.Tensor) -> torch.Tensor:
@@ -312,6 +317,10 @@ class HandPoints:
     c = 0, 1/S, ..., 1 once and read by linear interpolation (exact at the grid, a few
     micrometres between; the gradient is the table's slope): a handful of tensor ops per
     iteration instead of the whole FK chain. With None, the FK runs at every call.
+
+    Inside the optimiser the points travel as planes, (B, 3, M): the palm's rigid motion
+    is then one (3, 3) @ (3, M) product per grasp, several times faster on a CPU than
+    (M, 3) @ (3, 3), and `weighted_scalars_planes` reads them without a copy.
     """
 
     def __init__(self, config: PlannerConfig, primitive: str):
@@ -328,6 +337,7 @@ class HandPoints:
         # Which of the hand model's points these are, in the order `world` returns them.
         self.point_ids = torch.cat([torch.nonzero(palm)[:, 0], torch.nonzero(finger)[:, 0]])
         self.palm_points_base = points_link[palm]  # (P, 3), palm link frame = base frame
+        self.palm_planes_base = self.palm_points_base.T.contiguous()  # (3, P)
         self.finger_points_link = points_link[finger]  # (F, 3) in their links' frames
         self.finger_link_index = link_index[finger]  # (F,)
         self.steps = config.fk_table_steps
@@ -369,24 +379,41 @@ class HandPoints:
     def num_points(self) -> int:
         return int(len(self.palm_points_base) + len(self.finger_points_link))
 
+    @property
+    def needs_joints(self) -> bool:
+        """Whether `base_planes` reads the joints (FK at every call) or only the command."""
+        return self.steps is None
+
     def world_fk(self, joints: torch.Tensor, T_world_palm: torch.Tensor) -> torch.Tensor:
         """Any joints (B, 15), T_world_palm (B, 4, 4) -> points_world (B, M, 3) by FK."""
-        return self._to_world(self._fingers_fk(joints), T_world_palm)
-
-    def _to_world(self, fingers_base: torch.Tensor, T_world_palm: torch.Tensor) -> torch.Tensor:
-        points_base = torch.cat(
-            [self.palm_points_base.expand(len(fingers_base), -1, -1), fingers_base], dim=1
-        )
-        T_world_base = self.model.base_in_world(T_world_palm)
-        return points_base @ T_world_base[:, :3, :3].transpose(1, 2) + T_world_base[:, None, :3, 3]
+        planes = self.base_planes_of_fingers(self._fingers_fk(joints))
+        return self.planes_to_world(planes, T_world_palm).transpose(1, 2)
 
     def world(
-        self, command: torch.Tensor, joints: torch.Tensor, T_world_palm: torch.Tensor
+        self, command: torch.Tensor, joints: torch.Tensor | None, T_world_palm: torch.Tensor
     ) -> torch.Tensor:
-        """command (B, k), its joints (B, 15), T_world_palm (B, 4, 4) -> points_world
-        (B, M, 3), palm points first."""
+        """command (B, k), its joints (B, 15) (None if not `needs_joints`), T_world_palm
+        (B, 4, 4) -> points_world (B, M, 3), palm points first."""
+        planes = self.planes_to_world(self.base_planes(command, joints), T_world_palm)
+        return planes.transpose(1, 2)
+
+    def base_planes(self, command: torch.Tensor, joints: torch.Tensor | None) -> torch.Tensor:
+        """command (B, k), its joints (B, 15) or None -> points (B, 3, M) in the hand
+        base frame, palm points first."""
         fingers = self._fingers_fk(joints) if self.steps is None else self._fingers_table(command)
-        return self._to_world(fingers, T_world_palm)
+        return self.base_planes_of_fingers(fingers)
+
+    def base_planes_of_fingers(self, fingers_base: torch.Tensor) -> torch.Tensor:
+        """Finger points (B, F, 3) base frame -> the hand's points (B, 3, M), palm first."""
+        palm = self.palm_planes_base.expand(len(fingers_base), -1, -1)
+        return torch.cat([palm, fingers_base.transpose(1, 2)], dim=2)
+
+    def planes_to_world(
+        self, planes_base: torch.Tensor, T_world_palm: torch.Tensor
+    ) -> torch.Tensor:
+        """Points (B, 3, M) in the hand base frame -> (B, 3, M) world."""
+        T_world_base = self.model.base_in_world(T_world_palm)
+        return T_world_base[:, :3, :3] @ planes_base + T_world_base[:, :3, 3:]
 
 
 class _Problem:
@@ -416,9 +443,11 @@ class _Problem:
                 torch.as_tensor(demo.T_world_palm[None], dtype=torch.float32),
             )
             if self.rank_one:
-                self.demo_scalars = demo_reader.scalars(demo_points)[0]  # a (M,)
-                self.demo_direction = torch.as_tensor(demo_field.direction)
-                self.test_direction = torch.as_tensor(test_field.direction)
+                self.feature_energy = RankOneEnergy(
+                    demo_reader.scalars(demo_points)[0],  # a (M,)
+                    torch.as_tensor(demo_field.direction),
+                    torch.as_tensor(test_field.direction),
+                )
             else:
                 self.demo_features = demo_reader.features(demo_points)[0]  # (M, D)
 
@@ -445,28 +474,38 @@ class _Problem:
             self.open_joints = torch.as_tensor(mapping.open_joints, dtype=torch.float32)
             if not np.isfinite(self.preshape_open_rad):  # the pre-shape is the open shape
                 with torch.no_grad():
-                    self.open_fingers_base = self.clear_hand._fingers_fk(self.open_joints[None])
+                    open_fingers = self.clear_hand._fingers_fk(self.open_joints[None])
+                    self.open_planes_base = self.clear_hand.base_planes_of_fingers(open_fingers)
         self.scene_tree = None
-        self.scene_nearest: torch.Tensor | None = None  # (B, 2 M', 3), per neighbour search
+        self.scene_nearest: torch.Tensor | None = None  # (B, 3, 2 M'), per neighbour search
         if scene_points is not None and len(scene_points) > 0:
             self.scene_points_t = torch.as_tensor(np.asarray(scene_points, dtype=np.float32))
             self.scene_tree = cKDTree(np.asarray(scene_points, dtype=np.float64))
         self.index: torch.Tensor | None = None
+        posing = self.clear_hand if self.clear_hand is not None else self.hand
+        self.needs_joints = posing.needs_joints or (
+            self.clear_hand is not None and np.isfinite(self.preshape_open_rad)
+        )
 
     def parameters(self) -> list[torch.Tensor]:
         return [self.translation, self.rotation_6d, self.command]
 
     def pose(self) -> tuple[torch.Tensor, torch.Tensor]:
         """-> joints (B, 15), T_world_palm (B, 4, 4)."""
+        return joints_from_command(self.primitive, self.command), self.palm_pose()
+
+    def palm_pose(self) -> torch.Tensor:
+        """-> T_world_palm (B, 4, 4)."""
         rotation = matrix_from_rotation_6d(self.rotation_6d)
         translation = self.translation * self.config.translation_scale_m
         top = torch.cat([rotation, translation[..., None]], dim=-1)
         bottom = torch.tensor([0.0, 0.0, 0.0, 1.0]).expand(len(top), 1, 4)
-        return joints_from_command(self.primitive, self.command), torch.cat([top, bottom], 1)
+        return torch.cat([top, bottom], 1)
 
-    def refresh(self, points_world: torch.Tensor) -> None:
-        """Search neighbours for the current hand points (B, M, 3); cache what they give."""
-        self.index = self.test.neighbours(points_world)
+    def refresh(self, points_planes: torch.Tensor) -> None:
+        """Search neighbours for the current hand points (B, 3, M) world; cache what they
+        give."""
+        self.index = self.test.neighbours(points_planes.transpose(1, 2))
         self.neighbour_points = self.test.gather_points(self.index)
         if self.rank_one:
             self.neighbour_scalars = self.test.gather_scalars(self.index)
@@ -479,53 +518,56 @@ class _Problem:
 
     def energies(self, refresh: bool) -> dict[str, torch.Tensor]:
         """Per-grasp energies (B,) each: e_feat, e_norm, e_collision, energy."""
-        joints, T_world_palm = self.pose()
-        whole = None
+        T_world_palm = self.palm_pose()
+        joints = joints_from_command(self.primitive, self.command) if self.needs_joints else None
+        hand = None
         if self.clear_hand is not None:
-            whole = self.clear_hand.world(self.command, joints, T_world_palm)  # (B, M', 3)
-            points = whole.index_select(1, self.feature_of_whole)  # (B, M, 3)
+            # The whole hand as optimised and in its pre-shape, posed together.
+            base = torch.cat(
+                [
+                    self.clear_hand.base_planes(self.command, joints),
+                    self.preshape_planes_base(joints),
+                ],
+                dim=2,
+            )
+            hand = self.clear_hand.planes_to_world(base, T_world_palm)  # (B, 3, 2 M')
+            points = hand.index_select(2, self.feature_of_whole)  # (B, 3, M)
         else:
-            points = self.hand.world(self.command, joints, T_world_palm)  # (B, M, 3)
+            points = self.hand.planes_to_world(
+                self.hand.base_planes(self.command, joints), T_world_palm
+            )  # (B, 3, M)
         if refresh or self.index is None:
             self.refresh(points)
         if self.rank_one:
             test_scalars = weighted_scalars_planes(
-                points, self.neighbour_planes, self.neighbour_scalars, self.config.features
+                points.transpose(0, 1),
+                self.neighbour_planes,
+                self.neighbour_scalars,
+                self.config.features,
             )
-            e_feat = rank_one_energy(
-                self.demo_scalars, test_scalars, self.demo_direction, self.test_direction
-            )
+            e_feat = self.feature_energy(test_scalars)
         else:
-            e_feat = self.dense.energy(self.test.weights(points, self.neighbour_points))
+            weights = self.test.weights(points.transpose(1, 2), self.neighbour_points)
+            e_feat = self.dense.energy(weights)
         e_norm = 1.0 - (T_world_palm[:, :3, 0] * self.initial_x).sum(-1)
         energy = e_feat + self.config.lambda_norm * e_norm
         e_collision = torch.zeros_like(e_feat)
-        if self.config.use_collision:
-            e_collision = self.collision(joints, T_world_palm, refresh, whole)
+        if hand is not None:
+            e_collision = self.collision(hand, refresh)
             energy = energy + self.config.collision_weight * e_collision
         return {"energy": energy, "e_feat": e_feat, "e_norm": e_norm, "e_collision": e_collision}
 
-    def collision(
-        self,
-        joints: torch.Tensor,
-        T_world_palm: torch.Tensor,
-        refresh: bool = True,
-        whole: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """joints (B, 15), T_world_palm (B, 4, 4) -> (B,) mean squared depth (units of
-        collision_scale_m) of the whole hand, as optimised and in its pre-shape: below
-        the table, and within `collision_margin_m` of other scene points (nearest ones
-        searched again when `refresh`)."""
-        assert self.clear_hand is not None
-        if whole is None:  # the whole hand at these joints (`energies` passes it in)
-            whole = self.clear_hand.world(self.command, joints, T_world_palm)
-        hand = torch.cat([whole, self.preshape_points(joints, T_world_palm)], dim=1)  # (B, 2 M', 3)
-        depth = torch.zeros(hand.shape[:-1])
+    def collision(self, hand: torch.Tensor, refresh: bool = True) -> torch.Tensor:
+        """The whole hand (B, 3, 2 M') world, as optimised and in its pre-shape -> (B,)
+        mean squared depth (units of collision_scale_m) of its points below the table and
+        within `collision_margin_m` of other scene points (nearest ones searched again
+        when `refresh`)."""
+        depth = torch.zeros(len(hand), hand.shape[-1])
         if self.table_z is not None:
-            depth = depth + torch.relu(self.table_z - hand[..., 2])
+            depth = torch.relu(self.table_z - hand[:, 2])
         if self.scene_tree is not None:
             if refresh or self.scene_nearest is None:
-                flat = hand.detach().reshape(-1, 3)
+                flat = hand.detach().transpose(1, 2).reshape(-1, 3)
                 # Only neighbours that can come within the margin before the next search
                 # matter; the bounded search skips the rest (found = index < S).
                 _, nearest = self.scene_tree.query(
@@ -538,28 +580,28 @@ class _Problem:
                 found = (index < len(self.scene_points_t))[:, None]
                 far = flat + 1.0  # a stand-in 1.7 m away: no penalty
                 near = self.scene_points_t[index.clamp(max=len(self.scene_points_t) - 1)]
-                self.scene_nearest = torch.where(found, near, far).reshape(hand.shape)
-            distance = (hand - self.scene_nearest).norm(dim=-1)
+                nearest_points = torch.where(found, near, far).reshape(len(hand), -1, 3)
+                self.scene_nearest = nearest_points.transpose(1, 2).contiguous()
+            distance = (hand - self.scene_nearest).norm(dim=1)
             depth = depth + torch.relu(self.config.collision_margin_m - distance)
         return (depth / self.config.collision_scale_m).square().mean(-1)
 
-    def preshape_points(self, joints: torch.Tensor, T_world_palm: torch.Tensor) -> torch.Tensor:
-        """(B, 15), (B, 4, 4) -> the whole hand (B, M', 3) in world at the pre-shape the
-        grasp will start from (`opened_preshape` of these joints)."""
+    def preshape_planes_base(self, joints: torch.Tensor | None) -> torch.Tensor:
+        """joints (B, 15) (None where the pre-shape is the open shape) -> the whole hand
+        (B, 3, M') in the base frame at the pre-shape the grasp will start from
+        (`opened_preshape` of these joints)."""
         assert self.clear_hand is not None
         if not np.isfinite(self.preshape_open_rad):
-            fingers = self.open_fingers_base.expand(len(joints), -1, -1)
-        else:
-            opened = joints - self.preshape_open_rad * self.closing
-            pre = torch.where(
-                self.closing > 0,
-                torch.maximum(opened, self.open_joints),
-                torch.where(
-                    self.closing < 0, torch.minimum(opened, self.open_joints), self.open_joints
-                ),
-            )
-            fingers = self.clear_hand._fingers_fk(pre)
-        return self.clear_hand._to_world(fingers, T_world_palm)
+            return self.open_planes_base.expand(len(self.command), -1, -1)
+        opened = joints - self.preshape_open_rad * self.closing
+        pre = torch.where(
+            self.closing > 0,
+            torch.maximum(opened, self.open_joints),
+            torch.where(
+                self.closing < 0, torch.minimum(opened, self.open_joints), self.open_joints
+            ),
+        )
+        return self.clear_hand.base_planes_of_fingers(self.clear_hand._fingers_fk(pre))
 
     def project(self) -> None:
         with torch.no_grad():
@@ -679,7 +721,8 @@ def approach_ranked(grasps: list[PlannedGrasp], max_rise: float) -> list[Planned
 
 
 def _run(problem: _Problem, config: PlannerConfig, demo_id: str | None) -> list[PlannedGrasp]:
-    optimiser = torch.optim.Adam(problem.parameters(), lr=config.lr)
+    # fused: one kernel for all parameters' updates (the same Adam, a third of its time).
+    optimiser = torch.optim.Adam(problem.parameters(), lr=config.lr, fused=True)
     refresh_every = config.features.refresh_every
     for iteration in range(config.iterations):
         energy = problem.energies(refresh=iteration % refresh_every == 0)["energy"]

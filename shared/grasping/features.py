@@ -245,11 +245,12 @@ class _WeightedScalars(torch.autograd.Function):
     """b = sum_i s_i w~_i / (sum_i w~_i + bg), w~_i = 1 / (|q - x_i| + eps), with its
     gradient in q written out: db/dq = sum_i (b - s_i) / W * w~_i^2 / d_i (q - x_i).
     One fused backward instead of autograd's dozen ops, and coordinates kept in planes
-    ((3, B, M, k), no reductions over a length-3 axis): this is the optimiser's hot loop."""
+    (query (3, B, M), neighbours (3, B, M, k): no reductions over a length-3 axis): this
+    is the optimiser's hot loop."""
 
     @staticmethod
-    def forward(ctx, query, neighbour_planes, neighbour_scalars, eps_m, background):  # noqa: ANN001
-        diff = query.permute(2, 0, 1)[..., None] - neighbour_planes  # (3, B, M, k)
+    def forward(ctx, query_planes, neighbour_planes, neighbour_scalars, eps_m, background):  # noqa: ANN001
+        diff = query_planes[..., None] - neighbour_planes  # (3, B, M, k)
         squared = diff * diff
         distance = torch.sqrt(squared[0] + squared[1] + squared[2] + 1e-12)  # (B, M, k)
         inverse = 1.0 / (distance + eps_m)
@@ -263,7 +264,7 @@ class _WeightedScalars(torch.autograd.Function):
         diff, distance, inverse, scalars, value, total = ctx.saved_tensors
         coefficient = (grad_value / total)[..., None] * (value[..., None] - scalars)
         coefficient = coefficient * inverse * inverse / distance  # (B, M, k)
-        grad_query = (coefficient * diff).sum(-1).permute(1, 2, 0)  # (B, M, 3)
+        grad_query = (coefficient * diff).sum(-1)  # (3, B, M)
         return grad_query, None, None, None, None
 
 
@@ -281,21 +282,22 @@ def weighted_scalars(
     """Rank-one path: query (B, M, 3), neighbours (B, M, k, 3), their scalars (B, M, k)
     -> b (B, M), differentiable in the query points only (the neighbours are data)."""
     return weighted_scalars_planes(
-        query_world, neighbour_planes(neighbour_world), neighbour_scalars, config
+        query_world.permute(2, 0, 1), neighbour_planes(neighbour_world), neighbour_scalars, config
     )
 
 
 def weighted_scalars_planes(
-    query_world: torch.Tensor,
+    query_planes: torch.Tensor,
     planes: torch.Tensor,
     neighbour_scalars: torch.Tensor,
     config: FeatureConfig,
 ) -> torch.Tensor:
-    """`weighted_scalars` with the neighbours given as `neighbour_planes` (3, B, M, k):
-    what the optimiser caches between neighbour searches."""
+    """`weighted_scalars` with the coordinates as planes: query (3, B, M) (any strides),
+    neighbours as `neighbour_planes` (3, B, M, k), what the optimiser caches between
+    neighbour searches; their scalars (B, M, k) -> b (B, M)."""
     background = background_inverse(config, neighbour_scalars.shape[-1])
     return _WeightedScalars.apply(
-        query_world, planes, neighbour_scalars.contiguous(), config.eps_m, background
+        query_planes, planes, neighbour_scalars.contiguous(), config.eps_m, background
     )
 
 
