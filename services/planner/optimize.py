@@ -341,16 +341,17 @@ class HandPoints:
         self.finger_points_link = points_link[finger]  # (F, 3) in their links' frames
         self.finger_link_index = link_index[finger]  # (F,)
         self.steps = config.fk_table_steps
+        self.preshape_table: torch.Tensor | None = None  # `tabulate_preshape`
         if self.steps is not None:
             self._build_table(self.steps)
 
     def _build_table(self, steps: int) -> None:
         mapping = primitive_mapping(self.primitive)
         grid = torch.linspace(0.0, 1.0, steps + 1)
-        command = grid[:, None].expand(-1, mapping.command_dim)
-        with torch.no_grad():
-            table = self._fingers_fk(joints_from_command(self.primitive, command.contiguous()))
-        self.table = table.reshape(-1, 3)  # ((S + 1) * F, 3) base frame
+        self.grid_joints = joints_from_command(  # (S + 1, 15), the joints of c = i / S
+            self.primitive, grid[:, None].expand(-1, mapping.command_dim).contiguous()
+        )
+        self.table = self._tabulate(self.grid_joints)  # ((S + 1) * F, 3) base frame
         # Which command moves each finger point (held fingers: any, their rows are constant).
         finger_of_link = (self.finger_link_index - 1) // len(FINGER_LINK_SUFFIXES)
         column = np.zeros(len(finger_of_link), dtype=np.int64)
@@ -361,19 +362,52 @@ class HandPoints:
         self.column = torch.from_numpy(column)
         self.point_offset = torch.arange(len(column))
 
+    def _tabulate(self, grid_joints: torch.Tensor) -> torch.Tensor:
+        """Joints (S + 1, 15) on the command grid -> the table ((S + 1) * F, 3)."""
+        with torch.no_grad():
+            return self._fingers_fk(grid_joints.float()).reshape(-1, 3)
+
+    def tabulate_preshape(self, open_rad: float) -> None:
+        """Tabulate the pre-shape too: `opened_preshape` of the command's joints, each
+        finger's again a function of its own command alone, so the pre-shape hand costs
+        a table read per iteration instead of the FK chain (`preshape_base_planes`)."""
+        if self.steps is not None and np.isfinite(open_rad):
+            opened = opened_preshape(self.primitive, self.grid_joints.double().numpy(), open_rad)
+            self.preshape_table = self._tabulate(torch.from_numpy(opened))
+
     def _fingers_fk(self, joints: torch.Tensor) -> torch.Tensor:
         rotation, position = self.model.kinematics.rotations_positions(joints)
         return pose_points(rotation, position, self.finger_points_link, self.finger_link_index)
 
-    def _fingers_table(self, command: torch.Tensor) -> torch.Tensor:
-        """command (B, k) -> finger points (B, F, 3) base frame, interpolated."""
+    def _fingers_table(self, command: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+        """command (B, k) -> finger points (B, F, 3) base frame, interpolated in `table`."""
         scaled = command.clamp(0.0, 1.0).index_select(1, self.column) * self.steps  # (B, F)
         lower = scaled.detach().floor().clamp(0, self.steps - 1)
         fraction = (scaled - lower)[..., None]
         row = lower.long() * len(self.column) + self.point_offset
-        below = self.table.index_select(0, row.reshape(-1)).reshape(*row.shape, 3)
-        above = self.table.index_select(0, (row + len(self.column)).reshape(-1))
+        below = table.index_select(0, row.reshape(-1)).reshape(*row.shape, 3)
+        above = table.index_select(0, (row + len(self.column)).reshape(-1))
         return below + fraction * (above.reshape(*row.shape, 3) - below)
+
+    def preshape_base_planes(
+        self, command: torch.Tensor, joints: torch.Tensor | None, open_rad: float
+    ) -> torch.Tensor:
+        """The whole hand (B, 3, M) in the base frame at the pre-shape a grasp of this
+        command (its joints (B, 15), None if tabulated) starts from, `opened_preshape`
+        by `open_rad` (finite)."""
+        if self.preshape_table is not None:
+            return self.base_planes_of_fingers(self._fingers_table(command, self.preshape_table))
+        closing = torch.as_tensor(closing_direction(self.primitive), dtype=joints.dtype)
+        open_joints = torch.as_tensor(
+            primitive_mapping(self.primitive).open_joints, dtype=joints.dtype
+        )
+        opened = joints - open_rad * closing
+        pre = torch.where(
+            closing > 0,
+            torch.maximum(opened, open_joints),
+            torch.where(closing < 0, torch.minimum(opened, open_joints), open_joints),
+        )
+        return self.base_planes_of_fingers(self._fingers_fk(pre))
 
     @property
     def num_points(self) -> int:
@@ -400,8 +434,9 @@ class HandPoints:
     def base_planes(self, command: torch.Tensor, joints: torch.Tensor | None) -> torch.Tensor:
         """command (B, k), its joints (B, 15) or None -> points (B, 3, M) in the hand
         base frame, palm points first."""
-        fingers = self._fingers_fk(joints) if self.steps is None else self._fingers_table(command)
-        return self.base_planes_of_fingers(fingers)
+        if self.steps is None:
+            return self.base_planes_of_fingers(self._fingers_fk(joints))
+        return self.base_planes_of_fingers(self._fingers_table(command, self.table))
 
     def base_planes_of_fingers(self, fingers_base: torch.Tensor) -> torch.Tensor:
         """Finger points (B, F, 3) base frame -> the hand's points (B, 3, M), palm first."""
@@ -469,12 +504,13 @@ class _Problem:
             position = {int(i): k for k, i in enumerate(self.clear_hand.point_ids)}
             self.feature_of_whole = torch.tensor([position[int(i)] for i in self.hand.point_ids])
             self.preshape_open_rad = config.preshape_open_rad_of(primitive)
-            self.closing = torch.as_tensor(closing_direction(primitive), dtype=torch.float32)
-            mapping = primitive_mapping(primitive)
-            self.open_joints = torch.as_tensor(mapping.open_joints, dtype=torch.float32)
+            self.clear_hand.tabulate_preshape(self.preshape_open_rad)
             if not np.isfinite(self.preshape_open_rad):  # the pre-shape is the open shape
+                open_joints = primitive_mapping(primitive).open_joints
                 with torch.no_grad():
-                    open_fingers = self.clear_hand._fingers_fk(self.open_joints[None])
+                    open_fingers = self.clear_hand._fingers_fk(
+                        torch.as_tensor(open_joints[None], dtype=torch.float32)
+                    )
                     self.open_planes_base = self.clear_hand.base_planes_of_fingers(open_fingers)
         self.scene_tree = None
         self.scene_nearest: torch.Tensor | None = None  # (B, 3, 2 M'), per neighbour search
@@ -482,10 +518,8 @@ class _Problem:
             self.scene_points_t = torch.as_tensor(np.asarray(scene_points, dtype=np.float32))
             self.scene_tree = cKDTree(np.asarray(scene_points, dtype=np.float64))
         self.index: torch.Tensor | None = None
-        posing = self.clear_hand if self.clear_hand is not None else self.hand
-        self.needs_joints = posing.needs_joints or (
-            self.clear_hand is not None and np.isfinite(self.preshape_open_rad)
-        )
+        # The joints are needed in the loop only where the points come from the FK.
+        self.needs_joints = self.hand.needs_joints
 
     def parameters(self) -> list[torch.Tensor]:
         return [self.translation, self.rotation_6d, self.command]
@@ -587,21 +621,13 @@ class _Problem:
         return (depth / self.config.collision_scale_m).square().mean(-1)
 
     def preshape_planes_base(self, joints: torch.Tensor | None) -> torch.Tensor:
-        """joints (B, 15) (None where the pre-shape is the open shape) -> the whole hand
+        """joints (B, 15) (None where the points are tabulated) -> the whole hand
         (B, 3, M') in the base frame at the pre-shape the grasp will start from
         (`opened_preshape` of these joints)."""
         assert self.clear_hand is not None
         if not np.isfinite(self.preshape_open_rad):
             return self.open_planes_base.expand(len(self.command), -1, -1)
-        opened = joints - self.preshape_open_rad * self.closing
-        pre = torch.where(
-            self.closing > 0,
-            torch.maximum(opened, self.open_joints),
-            torch.where(
-                self.closing < 0, torch.minimum(opened, self.open_joints), self.open_joints
-            ),
-        )
-        return self.clear_hand.base_planes_of_fingers(self.clear_hand._fingers_fk(pre))
+        return self.clear_hand.preshape_base_planes(self.command, joints, self.preshape_open_rad)
 
     def project(self) -> None:
         with torch.no_grad():
