@@ -116,9 +116,9 @@ def time_neighbour_search(
     spent = [0.0]
     original = module._Problem.refresh
 
-    def timed(self, points_world):  # type: ignore[no-untyped-def]
+    def timed(self, points_planes):  # type: ignore[no-untyped-def]
         start = time.perf_counter()
-        original(self, points_world)
+        original(self, points_planes)
         spent[0] += time.perf_counter() - start
 
     module._Problem.refresh = timed  # type: ignore[method-assign]

@@ -342,6 +342,11 @@ class HandPoints:
         self.finger_link_index = link_index[finger]  # (F,)
         self.steps = config.fk_table_steps
         self.preshape_table: torch.Tensor | None = None  # `tabulate_preshape`
+        # (15,) the closing direction and open shape, for the pre-shape by FK.
+        self.closing = torch.as_tensor(closing_direction(primitive), dtype=torch.float32)
+        self.open_joints = torch.as_tensor(
+            primitive_mapping(primitive).open_joints, dtype=torch.float32
+        )
         if self.steps is not None:
             self._build_table(self.steps)
 
@@ -397,10 +402,7 @@ class HandPoints:
         by `open_rad` (finite)."""
         if self.preshape_table is not None:
             return self.base_planes_of_fingers(self._fingers_table(command, self.preshape_table))
-        closing = torch.as_tensor(closing_direction(self.primitive), dtype=joints.dtype)
-        open_joints = torch.as_tensor(
-            primitive_mapping(self.primitive).open_joints, dtype=joints.dtype
-        )
+        closing, open_joints = self.closing.to(joints.dtype), self.open_joints.to(joints.dtype)
         opened = joints - open_rad * closing
         pre = torch.where(
             closing > 0,
@@ -421,7 +423,7 @@ class HandPoints:
     def world_fk(self, joints: torch.Tensor, T_world_palm: torch.Tensor) -> torch.Tensor:
         """Any joints (B, 15), T_world_palm (B, 4, 4) -> points_world (B, M, 3) by FK."""
         planes = self.base_planes_of_fingers(self._fingers_fk(joints))
-        return self.planes_to_world(planes, T_world_palm).transpose(1, 2)
+        return self.planes_to_world(planes, T_world_palm).transpose(1, 2).contiguous()
 
     def world(
         self, command: torch.Tensor, joints: torch.Tensor | None, T_world_palm: torch.Tensor
@@ -429,7 +431,7 @@ class HandPoints:
         """command (B, k), its joints (B, 15) (None if not `needs_joints`), T_world_palm
         (B, 4, 4) -> points_world (B, M, 3), palm points first."""
         planes = self.planes_to_world(self.base_planes(command, joints), T_world_palm)
-        return planes.transpose(1, 2)
+        return planes.transpose(1, 2).contiguous()
 
     def base_planes(self, command: torch.Tensor, joints: torch.Tensor | None) -> torch.Tensor:
         """command (B, k), its joints (B, 15) or None -> points (B, 3, M) in the hand
