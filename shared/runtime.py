@@ -199,6 +199,7 @@ class Service:
                 meta = RequestMeta.parse(attachment.to_bytes() if attachment is not None else None)
             except BadRequestError as error:
                 error.service, error.verb = self.name, verb_contract.name
+                log.info("%s/%s refused a bad request: %s", self.name, verb_contract.name, error)
                 self._refuse(query, error)
                 return
             if verb_contract.inline:
@@ -339,7 +340,9 @@ class Service:
             except LensdffError as error:
                 error.service = error.service or self.name
                 error.verb = error.verb or verb
-                if not isinstance(error, BadRequestError):
+                if isinstance(error, BadRequestError):  # the caller's mistake: a note only
+                    log.info("%s/%s refused a bad request: %s", self.name, verb, error)
+                else:
                     log.warning("%s/%s: %s", self.name, verb, error)
                 query.reply_err(error_payload(error), encoding=ENCODING_JSON)
             except Exception as error:  # a bug: report it typed, keep serving

@@ -134,6 +134,11 @@ def test_200_malformed_requests_get_typed_bad_request(tmp_path) -> None:
             oversize = client_error(client, bytes(2_000_000))
             assert "exceeds the 1000000-byte limit" in oversize.message
         assert local.processes["planner"].alive()
+        # The service's log says why a caller was refused (a line per request, no trace).
+        with open(local.processes["planner"].log_path) as log:
+            text = log.read()
+        assert text.count("planner/ping refused a bad request") >= len(cases)
+        assert "Traceback" not in text
     finally:
         local.down()
 
