@@ -618,7 +618,9 @@ class _Problem:
                 near = self.scene_points_t[index.clamp(max=len(self.scene_points_t) - 1)]
                 nearest_points = torch.where(found, near, far).reshape(len(hand), -1, 3)
                 self.scene_nearest = nearest_points.transpose(1, 2).contiguous()
-            distance = (hand - self.scene_nearest).norm(dim=1)
+            # Summed squares, not `norm(dim=1)`: a strided norm over the length-3 axis is 17
+            # times slower here; the floor keeps the gradient finite on a scene point.
+            distance = ((hand - self.scene_nearest).square().sum(1) + 1e-12).sqrt()
             depth = depth + torch.relu(self.config.collision_margin_m - distance)
         return (depth / self.config.collision_scale_m).square().mean(-1)
 
