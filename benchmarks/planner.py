@@ -6,8 +6,10 @@
   the service's own default is 150 iterations for 8 times the grasps), otherwise the
   defaults (rank-one fields, KD-tree neighbours, FK table, the collision penalty against
   the table at z = 0) on a 3,000-point test cloud (a can of synthetic height-based
-  scalars, D = 384), median wall time of `--repeats` calls after one warm-up; and the
-  same without the collision penalty (the paper's energy).
+  scalars, D = 384), median wall time of `--repeats` calls after one warm-up; the
+  same without the collision penalty (the paper's energy); and the same with the points
+  of two other objects beside the can as obstacles (what a `grasp` request adds from
+  the view, `OBSTACLE_POINTS` of them).
 - optimize on raw features (the `none` ablation's path): the same can with full-rank
   D = 384 features (the rank-one ones plus noise), same defaults, median of `--repeats`.
 - dense baseline (as SparseDFF): every cloud point weighted by inverse distance for every
@@ -21,7 +23,7 @@
 The last line is machine-readable: `optimize_s_median=... dense_s_median=...
 speedup_vs_dense=... held3s_optimized=... held3s_sampler=...` (without the two held3s
 fields under `--no-sim`); the line before it `optimize_raw_s_median=...
-optimize_no_collision_s_median=...`.
+optimize_no_collision_s_median=... optimize_obstacles_s_median=...`.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from lensdff.shared.hand.primitives import joints_from_command
 FEATURE_DIM = 384
 PAPER_ITERATIONS = 300  # the paper's optimisation length, which the issue's target names
 CLOUD_POINTS = 3000
+OBSTACLE_POINTS = 3000
 
 
 def can_field(count: int = CLOUD_POINTS, seed: int = 0) -> Field:
@@ -74,6 +77,16 @@ def can_field(count: int = CLOUD_POINTS, seed: int = 0) -> Field:
     return Field(points, normals, scalars=scalars, direction=direction)
 
 
+def neighbour_points(count: int = OBSTACLE_POINTS, seed: int = 2) -> np.ndarray:
+    """(count, 3) world points of two boxes standing on z = 0 beside the can, 5 cm from
+    its side: obstacles for the collision penalty."""
+    rng = np.random.default_rng(seed)
+    half = count // 2
+    right = rng.uniform([0.08, -0.05, 0.0], [0.14, 0.05, 0.12], (half, 3))
+    left = rng.uniform([-0.15, -0.05, 0.0], [-0.09, 0.05, 0.08], (count - half, 3))
+    return np.concatenate([right, left])
+
+
 def can_wrap_demo() -> DemoGrasp:
     """The known-good wrap of tests/grasps.py around the can's axis at 5 cm height."""
     x, y = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, -1.0])
@@ -95,12 +108,19 @@ def raw_feature_field(field: Field, seed: int = 1) -> Field:
     return Field(field.points, field.normals, features=features.astype(np.float32))
 
 
-def time_optimize(field: Field, demo: DemoGrasp, config: PlannerConfig, repeats: int) -> list:
-    optimize(field, demo, field, "cylindrical", config, table_z=0.0)  # warm-up (caches)
+def time_optimize(
+    field: Field,
+    demo: DemoGrasp,
+    config: PlannerConfig,
+    repeats: int,
+    scene_points: np.ndarray | None = None,
+) -> list:
+    call = dict(table_z=0.0, scene_points=scene_points)
+    optimize(field, demo, field, "cylindrical", config, **call)  # warm-up (caches)
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
-        optimize(field, demo, field, "cylindrical", config, table_z=0.0)
+        optimize(field, demo, field, "cylindrical", config, **call)
         times.append(time.perf_counter() - start)
     return times
 
@@ -181,6 +201,7 @@ def measurements(repeats: int, dense_iterations: int) -> dict[str, float]:
     times = time_optimize(field, demo, config, repeats)
     paper_times = time_optimize(field, demo, replace(config, use_collision=False), repeats)
     raw_times = time_optimize(raw_feature_field(field), demo, config, repeats)
+    obstacle_times = time_optimize(field, demo, config, repeats, neighbour_points())
     threads = torch.get_num_threads()
     torch.set_num_threads(config.torch_threads or threads)  # same threads as optimize
     try:
@@ -205,6 +226,11 @@ def measurements(repeats: int, dense_iterations: int) -> dict[str, float]:
         + ", ".join(f"{t:.3f}" for t in raw_times)
         + " s"
     )
+    print(
+        f"optimize ({batch}, rank-one, {OBSTACLE_POINTS} obstacle points of other objects): "
+        + ", ".join(f"{t:.3f}" for t in obstacle_times)
+        + " s"
+    )
     print(f"dense baseline: {dense_per_iteration * 1e3:.1f} ms/iteration over {dense_iterations}")
     search, whole = time_neighbour_search(field, demo, config)
     print(
@@ -213,7 +239,8 @@ def measurements(repeats: int, dense_iterations: int) -> dict[str, float]:
     )
     print(
         f"optimize_raw_s_median={statistics.median(raw_times):.3f} "
-        f"optimize_no_collision_s_median={statistics.median(paper_times):.3f}"
+        f"optimize_no_collision_s_median={statistics.median(paper_times):.3f} "
+        f"optimize_obstacles_s_median={statistics.median(obstacle_times):.3f}"
     )
     return {
         "optimize_s_median": optimize_s,
