@@ -33,6 +33,13 @@ class TrialProtocol:
     # Pre-grasp overlap with the target itself deeper than this is flagged as
     # `target_penetration` (the trial still runs; see docs/evaluation.md).
     target_penetration_tolerance_m: float = 0.01
+    # Grasp joints this far past the hand's limits are still accepted (float and solver
+    # slack in a planner's output); further out the request is refused.
+    joint_limit_tolerance_rad: float = 1e-3
+    # Gravity onset: each support goes this far below the table and this far from the
+    # next one, so that nothing touches anything there.
+    away_depth_m: float = 100.0
+    away_spacing_m: float = 10.0
     # Buckets reported, as in the paper: held longer than 0, 1, 2, 3 s.
     buckets_s: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0)
 

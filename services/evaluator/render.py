@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pybullet
 from lensdff.evaluator.config import TrialProtocol
-from lensdff.evaluator.trials import AWAY_DEPTH_M, WorldCache, close_fingers, place_hand
+from lensdff.evaluator.trials import WorldCache, close_fingers, place_hand
 from lensdff.shared.errors import BadRequestError, LensdffError
 from lensdff.shared.messages import Grasp, Scene
 from lensdff.shared.sim.camera import CameraIntrinsics, look_at, render_observation
@@ -141,7 +141,7 @@ def render_grasp(
         if not with_hand:
             pybullet.resetBasePositionAndOrientation(
                 built.hand.body_id,
-                [0.0, 0.0, built.world.table_top_z_m - AWAY_DEPTH_M],
+                [0.0, 0.0, built.world.table_top_z_m - protocol.away_depth_m],
                 [0.0, 0.0, 0.0, 1.0],
                 physicsClientId=built.client_id,
             )

@@ -36,8 +36,6 @@ from lensdff.shared.runtime import Service, run_service
 
 log = logging.getLogger(__name__)
 
-JOINT_LIMIT_TOLERANCE_RAD = 1e-3
-
 
 # ---- worker processes -------------------------------------------------------------------
 def _init_worker() -> None:
@@ -78,13 +76,14 @@ def _make_scene(request: SceneRequest) -> Scene:
 
 
 # ---- validation that needs no simulator ---------------------------------------------------
-def check_grasps(grasps: Sequence[Grasp]) -> None:
-    """Joints within the hand's limits (NaN, inf and non-rigid poses fail in the message)."""
+def check_grasps(grasps: Sequence[Grasp], tolerance_rad: float) -> None:
+    """Joints within the hand's limits, give or take `tolerance_rad` (NaN, inf and
+    non-rigid poses fail in the message)."""
     for index, grasp in enumerate(grasps):
         for field in ("joints_pre_rad", "joints_target_rad"):
             joints = np.asarray(getattr(grasp, field))
-            low = joints < JOINT_LOWER_RAD - JOINT_LIMIT_TOLERANCE_RAD
-            high = joints > JOINT_UPPER_RAD + JOINT_LIMIT_TOLERANCE_RAD
+            low = joints < JOINT_LOWER_RAD - tolerance_rad
+            high = joints > JOINT_UPPER_RAD + tolerance_rad
             if low.any() or high.any():
                 bad = [JOINT_NAMES[i] for i in np.flatnonzero(low | high)]
                 raise BadRequestError(
@@ -146,7 +145,7 @@ class EvaluatorService(Service):
 
     def evaluate(self, request: EvaluateRequest) -> EvaluateReply:
         check_target(request.scene, request.target)
-        check_grasps(request.grasps)
+        check_grasps(request.grasps, self.config.protocol.joint_limit_tolerance_rad)
         count = len(request.grasps)
         results = self._run(
             _trial,

@@ -51,11 +51,6 @@ from lensdff.shared.sim.scene import SceneError, SimWorld, build_world
 
 log = logging.getLogger(__name__)
 
-# Where a support goes when it is taken away: this far below the table, and this far apart
-# from the next one, so that nothing touches anything there.
-AWAY_DEPTH_M = 100.0
-AWAY_SPACING_M = 10.0
-
 
 def free_fall_s(distance_m: float, gravity_m_s2: float) -> float:
     return math.sqrt(2.0 * distance_m / gravity_m_s2)
@@ -178,12 +173,15 @@ def _object_origin_world(loaded: LoadedObject) -> np.ndarray:
     return np.asarray(origin)
 
 
-def _take_away(world: SimWorld, supports: list[int], hand: PybulletHand) -> None:
-    """Move every support far below the table, apart from each other (see AWAY_*)."""
+def _take_away(
+    world: SimWorld, supports: list[int], hand: PybulletHand, protocol: TrialProtocol
+) -> None:
+    """Move every support far below the table, apart from each other (`away_*`)."""
     for rank, body_id in enumerate(supports):
+        away_z = world.table_top_z_m - protocol.away_depth_m
         pybullet.resetBasePositionAndOrientation(
             body_id,
-            [AWAY_SPACING_M * (rank + 1), 0.0, world.table_top_z_m - AWAY_DEPTH_M],
+            [protocol.away_spacing_m * (rank + 1), 0.0, away_z],
             [0.0, 0.0, 0.0, 1.0],
             physicsClientId=hand.client_id,
         )
@@ -277,7 +275,7 @@ def run_trial(
     joints_at_contact = np.clip(read_joints(hand), JOINT_LOWER_RAD, JOINT_UPPER_RAD)
 
     # Gravity onset: only the hand can hold the object now.
-    _take_away(world, supports, hand)
+    _take_away(world, supports, hand, protocol)
     pybullet.setGravity(0.0, 0.0, -protocol.gravity_m_s2, physicsClientId=client_id)
     # The hand's base is fixed, so the object's offset in the hand frame has the length of
     # its offset in world: the drop test needs no hand pose per step.

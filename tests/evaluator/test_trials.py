@@ -133,7 +133,10 @@ def test_joints_out_of_limits_and_unknown_targets_are_bad_requests(can_scene: Sc
     joints = grasp.joints_target_rad.copy()
     joints[4] = 2.5  # index j1 beyond 85 degrees
     with pytest.raises(BadRequestError, match="index_j1"):
-        check_grasps([grasp, grasp.model_copy(update={"joints_target_rad": joints})])
+        check_grasps(
+            [grasp, grasp.model_copy(update={"joints_target_rad": joints})],
+            TrialProtocol().joint_limit_tolerance_rad,
+        )
     with pytest.raises(BadRequestError, match="not in scene"):
         check_target(can_scene, "mug")
 
