@@ -341,8 +341,13 @@ class HandPoints:
         self.finger_points_link = points_link[finger]  # (F, 3) in their links' frames
         self.finger_link_index = link_index[finger]  # (F,)
         self.steps = config.fk_table_steps
-        self.preshape_table: torch.Tensor | None = None  # `tabulate_preshape`
-        # (15,) the closing direction and open shape, for the pre-shape by FK.
+        # The pre-shape `preshape_base_planes` gives, once `set_preshape` chose it: the
+        # open shape's points (B = 1), or a table of the opened joints', or neither (FK at
+        # every call).
+        self.preshape_open_rad: float | None = None
+        self.open_planes_base: torch.Tensor | None = None
+        self.preshape_table: torch.Tensor | None = None
+        # (15,) the closing direction and open shape, for the pre-shape.
         self.closing = torch.as_tensor(closing_direction(primitive), dtype=torch.float32)
         self.open_joints = torch.as_tensor(
             primitive_mapping(primitive).open_joints, dtype=torch.float32
@@ -372,11 +377,18 @@ class HandPoints:
         with torch.no_grad():
             return self._fingers_fk(grid_joints.float()).reshape(-1, 3)
 
-    def tabulate_preshape(self, open_rad: float) -> None:
-        """Tabulate the pre-shape too: `opened_preshape` of the command's joints, each
-        finger's again a function of its own command alone, so the pre-shape hand costs
-        a table read per iteration instead of the FK chain (`preshape_base_planes`)."""
-        if self.steps is not None and np.isfinite(open_rad):
+    def set_preshape(self, open_rad: float) -> None:
+        """The pre-shape `preshape_base_planes` gives: `opened_preshape` of the command's
+        joints by `open_rad`; inf: the open shape, one constant hand. With an FK table it
+        is tabulated as well (each finger's opened joints are again a function of its own
+        command alone), so it costs a table read per iteration instead of the FK chain."""
+        self.preshape_open_rad = open_rad
+        self.open_planes_base = self.preshape_table = None
+        if not np.isfinite(open_rad):
+            with torch.no_grad():
+                open_fingers = self._fingers_fk(self.open_joints[None])
+            self.open_planes_base = self.base_planes_of_fingers(open_fingers)
+        elif self.steps is not None:
             opened = opened_preshape(self.primitive, self.grid_joints.double().numpy(), open_rad)
             self.preshape_table = self._tabulate(torch.from_numpy(opened))
 
@@ -395,15 +407,18 @@ class HandPoints:
         return below + fraction * (above.reshape(*row.shape, 3) - below)
 
     def preshape_base_planes(
-        self, command: torch.Tensor, joints: torch.Tensor | None, open_rad: float
+        self, command: torch.Tensor, joints: torch.Tensor | None
     ) -> torch.Tensor:
-        """The whole hand (B, 3, M) in the base frame at the pre-shape a grasp of this
-        command (its joints (B, 15), None if tabulated) starts from, `opened_preshape`
-        by `open_rad` (finite)."""
+        """The hand (B, 3, M) in the base frame at the pre-shape (`set_preshape`) a grasp
+        of this command (B, k) starts from; its joints (B, 15) are read only where
+        neither the open shape nor a table gives it (None otherwise)."""
+        assert self.preshape_open_rad is not None, "set_preshape first"
+        if self.open_planes_base is not None:
+            return self.open_planes_base.expand(len(command), -1, -1)
         if self.preshape_table is not None:
             return self.base_planes_of_fingers(self._fingers_table(command, self.preshape_table))
         closing, open_joints = self.closing.to(joints.dtype), self.open_joints.to(joints.dtype)
-        opened = joints - open_rad * closing
+        opened = joints - self.preshape_open_rad * closing
         pre = torch.where(
             closing > 0,
             torch.maximum(opened, open_joints),
@@ -505,23 +520,13 @@ class _Problem:
             # the whole hand once per step and pick them out (`feature_of_whole`).
             position = {int(i): k for k, i in enumerate(self.clear_hand.point_ids)}
             self.feature_of_whole = torch.tensor([position[int(i)] for i in self.hand.point_ids])
-            self.preshape_open_rad = config.preshape_open_rad_of(primitive)
-            self.clear_hand.tabulate_preshape(self.preshape_open_rad)
-            if not np.isfinite(self.preshape_open_rad):  # the pre-shape is the open shape
-                open_joints = primitive_mapping(primitive).open_joints
-                with torch.no_grad():
-                    open_fingers = self.clear_hand._fingers_fk(
-                        torch.as_tensor(open_joints[None], dtype=torch.float32)
-                    )
-                    self.open_planes_base = self.clear_hand.base_planes_of_fingers(open_fingers)
+            self.clear_hand.set_preshape(config.preshape_open_rad_of(primitive))
         self.scene_tree = None
         self.scene_nearest: torch.Tensor | None = None  # (B, 3, 2 M'), per neighbour search
         if scene_points is not None and len(scene_points) > 0:
             self.scene_points_t = torch.as_tensor(np.asarray(scene_points, dtype=np.float32))
             self.scene_tree = cKDTree(np.asarray(scene_points, dtype=np.float64))
         self.index: torch.Tensor | None = None
-        # The joints are needed in the loop only where the points come from the FK.
-        self.needs_joints = self.hand.needs_joints
 
     def parameters(self) -> list[torch.Tensor]:
         return [self.translation, self.rotation_6d, self.command]
@@ -555,14 +560,16 @@ class _Problem:
     def energies(self, refresh: bool) -> dict[str, torch.Tensor]:
         """Per-grasp energies (B,) each: e_feat, e_norm, e_collision, energy."""
         T_world_palm = self.palm_pose()
-        joints = joints_from_command(self.primitive, self.command) if self.needs_joints else None
+        # The joints are needed in the loop only where the points come from the FK.
+        needs_joints = self.hand.needs_joints
+        joints = joints_from_command(self.primitive, self.command) if needs_joints else None
         hand = None
         if self.clear_hand is not None:
             # The whole hand as optimised and in its pre-shape, posed together.
             base = torch.cat(
                 [
                     self.clear_hand.base_planes(self.command, joints),
-                    self.preshape_planes_base(joints),
+                    self.clear_hand.preshape_base_planes(self.command, joints),
                 ],
                 dim=2,
             )
@@ -623,15 +630,6 @@ class _Problem:
             distance = ((hand - self.scene_nearest).square().sum(1) + 1e-12).sqrt()
             depth = depth + torch.relu(self.config.collision_margin_m - distance)
         return (depth / self.config.collision_scale_m).square().mean(-1)
-
-    def preshape_planes_base(self, joints: torch.Tensor | None) -> torch.Tensor:
-        """joints (B, 15) (None where the points are tabulated) -> the whole hand
-        (B, 3, M') in the base frame at the pre-shape the grasp will start from
-        (`opened_preshape` of these joints)."""
-        assert self.clear_hand is not None
-        if not np.isfinite(self.preshape_open_rad):
-            return self.open_planes_base.expand(len(self.command), -1, -1)
-        return self.clear_hand.preshape_base_planes(self.command, joints, self.preshape_open_rad)
 
     def project(self) -> None:
         with torch.no_grad():

@@ -116,18 +116,19 @@ def test_preshape_table_matches_the_forward_kinematics_of_the_opened_joints(prim
     whole = dataclasses.replace(PlannerConfig(), inner_side_only=False)
     open_rad = PlannerConfig().preshape_open_rad_of(primitive)
     table = HandPoints(whole, primitive)
-    table.tabulate_preshape(open_rad)
+    table.set_preshape(open_rad)
     k = primitive_mapping(primitive).command_dim
     command = torch.rand(6, k, generator=torch.Generator().manual_seed(1))
     joints = torch.as_tensor(joints_from_command_np(primitive, command.numpy()))
     pre = opened_preshape(primitive, joints.numpy(), open_rad)  # (6, 15), as planned grasps
     exact = table.base_planes_of_fingers(table._fingers_fk(torch.as_tensor(pre).float()))
-    tabulated = table.preshape_base_planes(command, None, open_rad)
+    tabulated = table.preshape_base_planes(command, None)
     assert tabulated.shape == (6, 3, 512)
     assert (tabulated - exact).abs().max() < 1e-4  # 0.1 mm
     # Without a table the same pre-shape comes from the FK at every call.
     fk = HandPoints(dataclasses.replace(whole, fk_table_steps=None), primitive)
-    by_fk = fk.preshape_base_planes(command, joints.float(), open_rad)
+    fk.set_preshape(open_rad)
+    by_fk = fk.preshape_base_planes(command, joints.float())
     assert (by_fk - exact).abs().max() < 1e-5
 
 
