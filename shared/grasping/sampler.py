@@ -6,10 +6,15 @@ object's principal-axes bounding box, made orthogonal to x (the other side when 
 one is nearly parallel to x), with a random sign; z = x cross y (along the fingers). Then
 the palm is placed so that the primitive's grasp centre (`GRASP_CENTRE_PALM_M`, the point in
 the palm frame that the fingers close around) sits half the object's local thickness
-behind p, and translational and rotational noise are added. Single-view normals do not say
-which side of a surface is outside, so a fraction of the samples approach from the other
-side (`back_side_fraction`). The command starts near the primitive's open pre-shape
-(c ~ U(0, `max_initial_command`), joints from the primitive's mapping, so within limits).
+behind p, and translational and rotational noise are added. Two rules for the lumbrical
+("Edge-on lumbrical", docs/benchmark.md): the palm turns about its y-axis so that -n runs
+along the jaw's opening, which rises toward the fingers with the open thumb
+(`APPROACH_TILT_RAD`), and it only targets points whose normal is not along the object's
+thinnest side (`SamplerConfig.edge_on_primitives`), so that the jaw spans that side.
+Single-view normals do not say which side of a surface is outside, so a fraction of the
+samples approach from the other side (`back_side_fraction`). The command starts near the
+primitive's open pre-shape (c ~ U(0, `max_initial_command`), joints from the primitive's
+mapping, so within limits).
 
 With `table_z` given, a sample whose pre-shape hand surface reaches below the table top
 (plus `table_clearance_m`) is rejected and drawn again.
@@ -50,6 +55,10 @@ GRASP_CENTRE_PALM_M: dict[str, tuple[float, float, float]] = {
     "tripod": (0.072, 0.023, 0.112),
     "lumbrical": (0.080, 0.010, 0.095),
 }
+# Where the approach (-normal) points in the palm frame, as a turn about the palm y-axis
+# (0: along the palm x-axis). The lumbrical's jaw opens along the rising thumb, about 20
+# degrees up from the palm x-axis toward the fingers ("Edge-on lumbrical", docs/benchmark.md).
+APPROACH_TILT_RAD: dict[str, float] = {"lumbrical": float(np.deg2rad(20.0))}
 if set(GRASP_CENTRE_PALM_M) != set(PRIMITIVES):
     raise RuntimeError("GRASP_CENTRE_PALM_M must cover every primitive")
 
@@ -72,6 +81,11 @@ class SamplerConfig:
     table_clearance_m: float = 0.005  # pre-shape hand points must stay this far above
     max_draw_rounds: int = 20  # rejection rounds for the table check
     hand_points: int = 512  # surface points used for the table check
+    # Primitives whose jaw closes along the palm z-axis (fingers above, thumb below):
+    # approached only at points whose normal is at most this |cos| from the object's
+    # thinnest side, so the thin side lies along z ("Edge-on lumbrical", docs/benchmark.md).
+    edge_on_primitives: tuple[str, ...] = ("lumbrical",)
+    edge_on_max_thin_alignment: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -83,7 +97,9 @@ class SampledGrasps:
     joints: np.ndarray  # (n, 15) float64 rad, the sampled (near pre-shape) joints
     command: np.ndarray  # (n, k) float64 in [0, 1], the primitive command of `joints`
     surface_point: np.ndarray  # (n, 3) float64 world, the cloud point each grasp targets
-    approach_world: np.ndarray  # (n, 3) float64 unit, palm x before noise (-normal)
+    # (n, 3) float64 unit, the line of approach before noise (-normal): the palm x, turned
+    # by the primitive's APPROACH_TILT_RAD about the palm y
+    approach_world: np.ndarray
     back_side: np.ndarray  # (n,) bool, approached from the far side of the surface
 
     def __len__(self) -> int:
@@ -218,6 +234,26 @@ def hand_min_height(
     return points[..., 2].min(dim=1).values.numpy()
 
 
+def _draw_points(
+    normals_world: np.ndarray,
+    sides: np.ndarray,
+    primitive: str,
+    count: int,
+    rng: np.random.Generator,
+    config: SamplerConfig,
+) -> np.ndarray:
+    """(count,) indices of the cloud points to approach. For an edge-on primitive, only
+    points whose normal is not along the thinnest side `sides[2]` (all points when none
+    qualifies): the jaw then spans the thin side instead of the object's width."""
+    if primitive in config.edge_on_primitives:
+        allowed = np.flatnonzero(
+            np.abs(normals_world @ sides[2]) <= config.edge_on_max_thin_alignment
+        )
+        if len(allowed):
+            return allowed[rng.integers(len(allowed), size=count)]
+    return rng.integers(len(normals_world), size=count)
+
+
 def _draw(
     points_world: np.ndarray,
     normals_world: np.ndarray,
@@ -229,21 +265,24 @@ def _draw(
     config: SamplerConfig,
 ) -> SampledGrasps:
     mapping = primitive_mapping(primitive)
-    index = rng.integers(len(points_world), size=count)
+    index = _draw_points(normals_world, sides, primitive, count, rng, config)
     back = rng.random(count) < config.back_side_fraction
     outward = normals_world[index] * np.where(back, -1.0, 1.0)[:, None]
     approach = -outward
     signs = np.where(rng.random(count) < 0.5, -1.0, 1.0)
-    rotations = _palm_rotations(approach, sides, signs, config.min_side_alignment)
+    tilt = APPROACH_TILT_RAD.get(primitive, 0.0)
+    turn = Rotation.from_rotvec([0.0, tilt, 0.0]).as_matrix()
+    approach_palm = turn[0]  # the approach direction in the palm frame, (cos t, 0, sin t)
+    rotations = _palm_rotations(approach, sides, signs, config.min_side_alignment) @ turn
     centre_palm = np.asarray(GRASP_CENTRE_PALM_M[primitive])
     translations = np.empty((count, 3))
     for i in range(count):
         point = points_world[index[i]]
         half = _half_thickness(tree, points_world, point, approach[i], config)
-        # The surface point sits `half` in front of the grasp centre, but never closer
-        # than the palm gap to (or behind) the palm face.
-        offset = centre_palm.copy()
-        offset[0] = max(centre_palm[0] - half, config.palm_gap_m)
+        # The surface point sits `half` in front of the grasp centre along the approach,
+        # but never closer than the palm gap to (or behind) the palm face.
+        offset = centre_palm - half * approach_palm
+        offset[0] = max(offset[0], config.palm_gap_m)
         translations[i] = point - rotations[i] @ offset
     # Noise: rotation about the targeted surface point's line of approach is what matters,
     # so rotate about the palm origin after placing it, then shift.

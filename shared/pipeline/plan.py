@@ -157,7 +157,7 @@ QUICK_DEMOS: tuple[DemoSpec, ...] = (
     DemoSpec("pitcher", "hook", "the handle of a pitcher"),
     DemoSpec("water bottle", "pinch", "a water bottle"),
     DemoSpec("water bottle", "tripod", "a water bottle"),
-    DemoSpec("pitcher", "lumbrical", "a pitcher"),
+    DemoSpec("cracker box", "lumbrical", "a cracker box"),
 )
 
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.grasping.sampler import (
+    APPROACH_TILT_RAD,
     GRASP_CENTRE_PALM_M,
     SamplerConfig,
     estimate_normals,
@@ -34,6 +35,24 @@ def can_cloud(count: int = 3000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]
     top_points = np.stack([r * np.cos(a), r * np.sin(a), np.full(top, CAN_HEIGHT_M)], axis=1)
     points = np.concatenate([side_points, top_points])
     normals = np.concatenate([radial, np.tile([0.0, 0.0, 1.0], (top, 1))])
+    return points, normals
+
+
+BOX_SIZE_M = (0.16, 0.09, 0.04)  # a flat box (x, y, z), thinnest along z
+
+
+def box_cloud(count: int = 4000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A box centred at the origin, sides BOX_SIZE_M along the world axes: points (N, 3) on
+    its faces (as many per area), outward normals (N, 3)."""
+    rng = np.random.default_rng(seed)
+    half = np.asarray(BOX_SIZE_M) / 2.0
+    areas = np.array([half[1] * half[2], half[0] * half[2], half[0] * half[1]])
+    axis = rng.choice(3, size=count, p=areas / areas.sum())
+    sign = np.where(rng.random(count) < 0.5, -1.0, 1.0)
+    points = rng.uniform(-half, half, size=(count, 3))
+    points[np.arange(count), axis] = sign * half[axis]
+    normals = np.zeros((count, 3))
+    normals[np.arange(count), axis] = sign
     return points, normals
 
 
@@ -86,6 +105,44 @@ def test_cylindrical_wrap_on_the_side_matches_the_known_good_geometry() -> None:
         axis_palm = T[:3, :3].T @ (axis_point - T[:3, 3])
         assert axis_palm[0] == pytest.approx(centre_palm[0], abs=0.004)
         assert axis_palm[2] == pytest.approx(centre_palm[2], abs=1e-6)
+
+
+def test_lumbrical_approaches_a_box_edge_on_with_the_jaw_tilt() -> None:
+    """The lumbrical's jaw (fingers over a thumb rising toward them) spans the box's thin
+    side: only the narrow faces are approached, along the jaw's opening, not the palm x."""
+    points, normals = box_cloud()
+    grasps = sample_grasps(points, normals, "lumbrical", 64, rng=11, config=NO_NOISE)
+    index = [np.flatnonzero(np.all(points == p, axis=1))[0] for p in grasps.surface_point]
+    assert np.all(np.abs(normals[index, 2]) < 0.5)  # never a large face (thin side along z)
+    tilt = APPROACH_TILT_RAD["lumbrical"]
+    assert np.deg2rad(10.0) < tilt < np.deg2rad(30.0)
+    rotation = grasps.T_world_palm[:, :3, :3]
+    approach_palm = np.einsum("nji,nj->ni", rotation, -normals[index])
+    np.testing.assert_allclose(
+        approach_palm, np.tile([np.cos(tilt), 0.0, np.sin(tilt)], (64, 1)), atol=1e-9
+    )
+    # The grasp centre lies behind the targeted point along that line of approach.
+    surface_palm = np.einsum(
+        "nji,nj->ni", rotation, grasps.surface_point - grasps.T_world_palm[:, :3, 3]
+    )
+    to_centre = np.asarray(GRASP_CENTRE_PALM_M["lumbrical"]) - surface_palm
+    along = to_centre @ np.array([np.cos(tilt), 0.0, np.sin(tilt)])
+    assert np.all(along > 0.0)
+    unclipped = surface_palm[:, 0] > SamplerConfig().palm_gap_m + 1e-9
+    assert unclipped.sum() > 32
+    np.testing.assert_allclose(
+        np.linalg.norm(np.cross(to_centre[unclipped], approach_palm[unclipped]), axis=1),
+        0.0,
+        atol=1e-9,
+    )
+
+
+def test_other_primitives_approach_any_face_along_the_palm_x() -> None:
+    points, normals = box_cloud()
+    grasps = sample_grasps(points, normals, "pinch", 64, rng=12, config=NO_NOISE)
+    index = [np.flatnonzero(np.all(points == p, axis=1))[0] for p in grasps.surface_point]
+    assert np.any(np.abs(normals[index, 2]) > 0.99)  # the large faces too
+    np.testing.assert_allclose(grasps.T_world_palm[:, :3, 0], -normals[index], atol=1e-9)
 
 
 def test_back_side_samples_approach_along_the_normal() -> None:
