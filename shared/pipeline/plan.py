@@ -149,9 +149,10 @@ assert not DEMO_OBJECTS & TEST_OBJECTS, "demo and test objects must be disjoint"
 
 
 # The quick main job's demo set, one per primitive: the demo of each primitive that held
-# most often on the *other demo objects* in the last `lensdff tune demos` (docs/benchmark.md,
-# "Demo retrieval"; no test object took part). If one cannot be recorded, the next spec of
-# its primitive in DEMO_SCENES' order is.
+# most often on the *other demo objects* in the `lensdff tune demos` run it was chosen from
+# (docs/benchmark.md, "Demo retrieval", "Edge-on lumbrical"; no test object took part; which
+# demo leads can move between recordings). If one cannot be recorded, the next spec of its
+# primitive in DEMO_SCENES' order is.
 QUICK_DEMOS: tuple[DemoSpec, ...] = (
     DemoSpec("water bottle", "cylindrical", "a water bottle"),
     DemoSpec("pitcher", "hook", "the handle of a pitcher"),
