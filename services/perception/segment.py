@@ -310,10 +310,32 @@ class Plane:
         return distance
 
 
+def ransac_plane(
+    points: np.ndarray, distance_m: float, iterations: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The plane through three of `points` (P, 3) that has the most points within
+    `distance_m`, of `iterations` random triples: (normal (3,) unit, offset), flattened to
+    (4,), and the inliers' indices. The first best triple wins a tie, so the same points
+    and `rng` always give the same plane (open3d's multithreaded `segment_plane` does not,
+    whatever its seed: its inliers varied between calls on one view)."""
+    triples = rng.integers(len(points), size=(iterations, 3))
+    a, b, c = points[triples[:, 0]], points[triples[:, 1]], points[triples[:, 2]]
+    normals = np.cross(b - a, c - a)  # (I, 3)
+    length = np.linalg.norm(normals, axis=1)
+    degenerate = length < 1e-12  # a repeated or collinear triple: no plane
+    normals = normals / np.where(degenerate, 1.0, length)[:, None]
+    offsets = -np.einsum("ij,ij->i", normals, a)
+    support = (np.abs(points @ normals.T + offsets) <= distance_m).sum(axis=0)  # (I,)
+    support[degenerate] = -1
+    best = int(np.argmax(support))
+    inliers = np.flatnonzero(np.abs(points @ normals[best] + offsets[best]) <= distance_m)
+    return np.append(normals[best], offsets[best]), inliers
+
+
 def fit_table_plane(
     points_world: np.ndarray, camera_position_world: np.ndarray, config: SegmentConfig
 ) -> Plane:
-    """The dominant plane of a view (open3d RANSAC on a thinned cloud, least-squares refit).
+    """The dominant plane of a view (RANSAC on a thinned cloud, least-squares refit).
 
     Raises `NotFoundError` when no plane holds `plane_min_inlier_fraction` of the thinned
     cloud: without a table there is nothing to segment objects from.
@@ -324,15 +346,20 @@ def fit_table_plane(
     n_thinned = len(thinned.points)
     if n_thinned < 3:
         raise NotFoundError(f"the view has too few depth points ({len(points_world)}) for a table")
-    o3d.utility.random.seed(config.random_seed)
-    model, inliers = thinned.segment_plane(config.plane_distance_m, 3, config.plane_iterations)
+    thinned_points = np.asarray(thinned.points)
+    model, inliers = ransac_plane(
+        thinned_points,
+        config.plane_distance_m,
+        config.plane_iterations,
+        np.random.default_rng(config.random_seed),
+    )
     if len(inliers) < config.plane_min_inlier_fraction * n_thinned:
         raise NotFoundError(
             f"no table plane in the view: the best plane holds {len(inliers)} of "
             f"{n_thinned} points",
             details={"best_score": None, "scores": []},
         )
-    inlier_points = np.asarray(thinned.points)[inliers]
+    inlier_points = thinned_points[inliers]
     centroid = inlier_points.mean(axis=0)
     normal = np.linalg.svd(inlier_points - centroid, full_matrices=False)[2][2]
     if float(np.dot(normal, model[:3])) < 0:

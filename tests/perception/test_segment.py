@@ -26,6 +26,7 @@ from lensdff.perception.segment import (
     backproject,
     flying_pixels,
     make_segmenter,
+    ransac_plane,
     segment,
     validate_view,
 )
@@ -288,6 +289,37 @@ def test_flying_pixels_are_found_and_kept_out_of_masks() -> None:
 
     assert in_masks(DEFAULT_CONFIG) == 0
     assert in_masks(replace(DEFAULT_CONFIG, flying_jump_m=np.inf)) > 0.5 * len(curtain)
+
+
+def test_ransac_finds_the_plane_among_outliers_and_always_the_same() -> None:
+    rng = np.random.default_rng(3)
+    normal = np.array([0.1, -0.2, 1.0]) / np.linalg.norm([0.1, -0.2, 1.0])
+    in_plane = np.cross(normal, np.eye(3))[:2]  # two directions in the plane
+    table = rng.uniform(-0.4, 0.4, (600, 2)) @ in_plane + 0.7 * normal
+    table += rng.normal(0.0, 0.001, (600, 1)) * normal
+    clutter = rng.uniform(-0.4, 0.4, (400, 3)) + 0.8 * normal  # objects, walls, noise
+    points = rng.permutation(np.concatenate([table, clutter]))
+
+    fits = [ransac_plane(points, 0.005, 150, np.random.default_rng(0)) for _ in range(5)]
+
+    model, inliers = fits[0]
+    assert abs(abs(model[:3] @ normal) - 1.0) < 1e-3  # the table's normal, either sign
+    assert abs(abs(model[3]) - 0.7) < 0.003
+    on_table = np.abs(points @ normal - 0.7) < 0.004
+    assert np.isin(np.flatnonzero(on_table), inliers).mean() > 0.95
+    for other_model, other_inliers in fits[1:]:  # seeded: one answer, not one per call
+        assert np.array_equal(other_model, model) and np.array_equal(other_inliers, inliers)
+
+
+def test_ransac_skips_repeated_and_collinear_triples() -> None:
+    line = np.linspace(0.0, 1.0, 50)[:, None] * np.array([[1.0, 0.0, 0.0]])
+    plane = np.array([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]])
+    points = np.concatenate([line, plane])  # most triples are degenerate
+
+    model, inliers = ransac_plane(points, 1e-6, 400, np.random.default_rng(0))
+
+    assert np.allclose(np.abs(model), [0.0, 0.0, 1.0, 0.0])
+    assert len(inliers) == len(points)  # the line lies in that plane too
 
 
 def test_a_bare_table_has_no_candidate() -> None:
