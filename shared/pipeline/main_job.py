@@ -118,10 +118,13 @@ def ensure_demos(
         )
     if not wanted:
         return [f"demo store holds {len(usable)} usable demos; nothing to record", *notes]
-    bar = tqdm(wanted, desc="recording demos", unit="demo")
-    for scene_spec, spec in bar:
+    # Quick: one demo per primitive is enough, so the bar counts primitives (a spec that
+    # finds no grasp passes its primitive on to the next spec); full: every spec.
+    lacking = needed_primitives() - have_primitives
+    bar = tqdm(total=len(wanted) if full else len(lacking), desc="recording demos", unit="demo")
+    for scene_spec, spec in wanted:
         if not full and spec.primitive in have_primitives:
-            continue  # quick: one demo per primitive is enough
+            continue
         scene = scene_of(client, scene_spec.seed, list(scene_spec.objects))
         try:
             summary = record_demo(
@@ -136,9 +139,13 @@ def ensure_demos(
         except NoHoldingGraspError as error:
             notes.append(f"skipped {spec.object_name}/{spec.primitive}: {error.message}")
             failures.add(failure_key(spec, scene_spec.seed, str(backend), settings), error.message)
+            if full:
+                bar.update()
             continue
         have_primitives.add(spec.primitive)
+        bar.update()
         notes.append(f"recorded {summary.demo_id}")
+    bar.close()
     missing = needed_primitives() - have_primitives
     if missing:
         notes.append(f"no demo for {', '.join(sorted(missing))}: those targets will fail")
