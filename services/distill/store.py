@@ -339,8 +339,9 @@ class DemoStore:
     data_dir: created if missing. backend, feature_dim: the running service's
     vision-language backend; when given, `add` and `import_` refuse other backends
     (list/get still show every demo). max_bytes: optional cap on the database size (adds
-    beyond it fail with UnavailableError, like a full disk). Safe to share between threads;
-    many processes may open the same directory.
+    beyond it fail with UnavailableError, like a full disk). create: False to refuse
+    (NotFoundError) a directory that holds no store yet instead of starting one. Safe to
+    share between threads; many processes may open the same directory.
     """
 
     def __init__(
@@ -351,6 +352,7 @@ class DemoStore:
         *,
         busy_timeout_s: float = 30.0,
         max_bytes: int | None = None,
+        create: bool = True,
         _in_transaction: Callable[[str], None] | None = None,
     ) -> None:
         # `_in_transaction(demo_id)` runs inside `add`'s transaction, after every row is
@@ -363,6 +365,11 @@ class DemoStore:
         self._lock = threading.Lock()
         self._in_transaction = _in_transaction
         self._busy_timeout_s = busy_timeout_s
+        if not create and not self.path.is_file():
+            raise NotFoundError(
+                f"no demo store in {self.data_dir} (no {DB_FILENAME}): the distill service "
+                "keeps it in its data_dir, LENSDFF_HOME/data by default"
+            )
         self._conn = self._open()
         if max_bytes is not None:
             page_size = self._conn.execute("PRAGMA page_size").fetchone()[0]

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from lensdff.shared.client import Client
 from lensdff.shared.config import runtime_settings
-from lensdff.shared.errors import BadRequestError, NotFoundError
+from lensdff.shared.errors import BadRequestError
 from lensdff.shared.messages import (
     PRIMITIVES,
     RETRIEVAL_RULES,
@@ -200,16 +200,11 @@ def add_demo_arguments(
 def demo_main(args: argparse.Namespace) -> int:
     if args.demo_command in ("export", "import"):
         from lensdff.distill.service import DistillSettings
-        from lensdff.distill.store import DB_FILENAME, DemoStore
+        from lensdff.distill.store import DemoStore
 
         data_dir = args.data_dir or DistillSettings.from_env().data_dir
-        if args.demo_command == "export" and not (data_dir / DB_FILENAME).is_file():
-            # Opening would create an empty store there and export nothing.
-            raise NotFoundError(
-                f"no demo store in {data_dir} (no {DB_FILENAME}): give --data-dir the folder "
-                "that holds it (the distill service's data_dir, LENSDFF_HOME/data by default)"
-            )
-        with DemoStore(data_dir) as store:
+        # Export reads a store that must exist; import may start a new one.
+        with DemoStore(data_dir, create=args.demo_command == "import") as store:
             if args.demo_command == "export":
                 ids = [i.strip() for i in args.ids.split(",")] if args.ids else None
                 written = store.export(args.path, ids)
