@@ -83,13 +83,14 @@ class PlannerConfig:
     # Ours, not the paper's: the service optimises `initial_per_grasp` initial grasps for
     # each grasp a request asks for and returns the ones of lowest final energy
     # (docs/benchmark.md, "More initial grasps"); 1 is the paper's 10 planned, 10 returned.
-    initial_per_grasp: int = 8
+    # 16 held 23-24 more of 480 grasps than 8 on two sets of unused layouts; 32 no more.
+    initial_per_grasp: int = 16
     # Ours, not the paper's: of those, grasps whose palm approach axis (x, toward the
     # object) rises more than this (its world z component; z is up, the table's normal)
     # come after the others, each group by energy: a hand reaching up from below holds
     # less often (docs/benchmark.md, "Approach from below"). inf: by energy alone.
     max_approach_rise: float = 0.15
-    # The paper's 300 iterations for 10 grasps; ours 150 for 8 times as many: more initial
+    # The paper's 300 iterations for 10 grasps; ours 150 for 16 times as many: more initial
     # grasps held more often than more iterations at the same cost (docs/benchmark.md).
     iterations: int = 150
     lr: float = 1e-2  # Adam learning rate (paper)

@@ -510,7 +510,7 @@ def test_planner_settings_come_from_the_environment_with_errors_naming_the_varia
     )
     assert config.max_approach_rise == np.inf and PlannerConfig().max_approach_rise == 0.15
     assert config.iterations == 50
-    assert config.initial_per_grasp == 1 and PlannerConfig().initial_per_grasp == 8
+    assert config.initial_per_grasp == 1 and PlannerConfig().initial_per_grasp == 16
     assert config.preshape_open_primitives == ("pinch", "tripod")
     assert config.preshape_open_rad_of("pinch") == np.inf
     none = planner_config_from_env({"LENSDFF_PLANNER_PRESHAPE_OPEN_PRIMITIVES": ""})
