@@ -14,6 +14,7 @@ verb, which keeps it in `<data dir>/tau.json`), used from its next request on.
 from __future__ import annotations
 
 import argparse
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +34,7 @@ from lensdff.shared.pipeline.plan import demo_specs
 from lensdff.shared.pipeline.record import scene_of
 from lensdff.shared.pipeline.validation import (
     MIN_VALIDATION_GRASPS,
+    SEPARATION_STANDARD_ERRORS,
     VALIDATION_LAYOUTS,
     grasp_and_count,
     run_validation,
@@ -113,6 +115,19 @@ def best_tau(curve: list[tuple[float, float]], current: float) -> float:
     return min((tau for tau, value in curve if value == top), key=lambda t: abs(t - current))
 
 
+def standard_errors_arg(text: str) -> float:
+    """--separate: a finite number of standard errors, 0 or more."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(
+            f"--separate takes a number of standard errors, 0 or more; got {text!r}"
+        )
+    return value
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "what",
@@ -137,6 +152,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         " 0: --layouts only)",
     )
     parser.add_argument(
+        "--separate",
+        type=standard_errors_arg,
+        default=SEPARATION_STANDARD_ERRORS,
+        metavar="SE",
+        help="demos: measure the demos of a primitive within SE standard errors of its"
+        " leader's rate on more layouts, one round at a time, until they are apart or no"
+        f" layout is left (default {SEPARATION_STANDARD_ERRORS:g}; 0: no extra rounds)",
+    )
+    parser.add_argument(
         "--chart",
         type=Path,
         default=Path("report/demo-validation.png"),
@@ -158,7 +182,12 @@ def tune_demos(args: argparse.Namespace) -> int:
             print(note, flush=True)
         demos, _ = usable_demos(client)
         tallies = run_validation(
-            client, demos, args.grasps, args.layouts, min_grasps=args.min_grasps
+            client,
+            demos,
+            args.grasps,
+            args.layouts,
+            min_grasps=args.min_grasps,
+            standard_errors=args.separate,
         )
         if not args.dry_run:
             store_tallies(client, tallies)

@@ -8,8 +8,11 @@ demo is measured the way `lensdff tune tau` measures tau, in simulation and on t
 objects only (never a test object): for every demo spec of the demo's primitive on
 *another* object, in each validation layout, the planner's `grasp` is asked with that demo
 named (`GraspRequest.demo_id`), the grasps are evaluated, and the demo's tally is how many
-of all those grasps held > 3 s. The tallies go to the demo store (`demos/validation`),
-where "validated" retrieval ranks by them (services/distill/domain.py `retrieve`).
+of all those grasps held > 3 s. Demos of one primitive whose tallies are too close to
+tell apart (`close_to_leader`) are then measured together on more layouts, one at a time,
+until they are not or no validation layout is left. The tallies go to the demo store
+(`demos/validation`), where "validated" retrieval ranks by them (services/distill/domain.py
+`retrieve`).
 
 A tally measures the demo with the planner and evaluator as configured when it was made:
 run `lensdff tune demos` again after changing them.
@@ -17,8 +20,9 @@ run `lensdff tune demos` again after changing them.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from lensdff.shared.client import Client
@@ -49,6 +53,12 @@ VALIDATION_LAYOUTS = (0, 1)  # the demo scenes as recorded, and one other placem
 # 2, 3, ..., until it has. At 40 grasps two demos near 50 % differ by +-11 % (one standard
 # error) from noise alone; at 100, +-7 %.
 MIN_VALIDATION_GRASPS = 100
+# After that, the demos of a primitive whose rate is within this many standard errors of
+# the leader's (of the difference of the two rates) get the next layout too, round after
+# round, until no other is that close or MAX_VALIDATION_LAYOUT is reached. Two tripod
+# demos once led by 64 against 61 of 120 grasps (0.4 standard errors): which was
+# retrieved came down to three grasps. 0 turns the extra rounds off.
+SEPARATION_STANDARD_ERRORS = 1.0
 
 
 @dataclass
@@ -58,6 +68,11 @@ class Tally:
     grasps: int = 0
     targets: int = 0  # validation (layout, object) pairs it was tried on
     errors: int = 0  # requests that failed (their grasps count as not held)
+    layouts: set[int] = field(default_factory=set)  # the validation layouts it was tried in
+
+    @property
+    def rate(self) -> float:
+        return self.held / self.grasps if self.grasps else 0.0
 
 
 @dataclass(frozen=True)
@@ -133,6 +148,95 @@ def grasp_and_count(
     return reply, sum(bool(r.held_over_s.get(HOLD_BUCKET)) for r in evaluated.results)
 
 
+def rate_gap_standard_error(a: Tally, b: Tally) -> float:
+    """Standard error of the difference of two tallies' rates, from their pooled rate (the
+    two-proportion test's): sqrt(p (1 - p) (1 / n_a + 1 / n_b)). inf if either has none."""
+    if not a.grasps or not b.grasps:
+        return math.inf
+    pooled = (a.held + b.held) / (a.grasps + b.grasps)
+    return math.sqrt(pooled * (1.0 - pooled) * (1.0 / a.grasps + 1.0 / b.grasps))
+
+
+def close_to_leader(tallies: Sequence[Tally], standard_errors: float) -> list[Tally]:
+    """Of one primitive's tallies, the leader (highest rate; the first of equals) and every
+    other whose rate is within `standard_errors` standard errors of the leader's
+    (`rate_gap_standard_error`); [] if no other is that close, or with fewer than two."""
+    measured = [t for t in tallies if t.grasps]
+    if len(measured) < 2 or standard_errors <= 0:
+        return []
+    leader = max(measured, key=lambda t: t.rate)
+    close = [
+        t
+        for t in measured
+        if t is not leader
+        and leader.rate - t.rate < standard_errors * rate_gap_standard_error(leader, t)
+    ]
+    return [leader, *close] if close else []
+
+
+def separating_jobs(
+    tallies: dict[str, Tally], num_grasps: int, standard_errors: float
+) -> list[Job]:
+    """The next round of validation: for each primitive whose demos are `close_to_leader`,
+    those demos in the layout after the highest any of them was tried in (none for a
+    primitive past MAX_VALIDATION_LAYOUT)."""
+    by_primitive: dict[str, list[Tally]] = {}
+    for tally in tallies.values():
+        by_primitive.setdefault(tally.demo.primitive, []).append(tally)
+    jobs = []
+    for group in by_primitive.values():
+        close = close_to_leader(group, standard_errors)
+        if not close:
+            continue
+        layout = max((layout for t in close for layout in t.layouts), default=-1) + 1
+        if layout <= MAX_VALIDATION_LAYOUT:
+            demos = [t.demo for t in close]
+            jobs += jobs_for(demos, (layout,), num_grasps=num_grasps, min_grasps=0)
+    return jobs
+
+
+def _validate_job(
+    client: Client,
+    job: Job,
+    tallies: dict[str, Tally],
+    num_grasps: int,
+    timeout_s: float,
+    progress: Callable[[Tally, int], None] | None,
+) -> None:
+    """Plan and evaluate `job`'s target with each of its demos, adding to their tallies."""
+    scene = scene_of(
+        client, job.scene.seed + LAYOUT_SEED_STEP * job.layout, list(job.scene.objects)
+    )
+    views = client.request(
+        "evaluator",
+        "observe",
+        ObserveRequest(scene=scene, view_set="test", target=job.spec.object_name),
+        timeout_s=timeout_s,
+    )
+    assert isinstance(views, ObserveReply)
+    for demo in job.demos:
+        tally = tallies[demo.demo_id]
+        held = 0
+        try:
+            request = GraspRequest(
+                prompt=job.spec.prompt,
+                primitive=job.spec.primitive,  # type: ignore[arg-type]
+                observations=views.observations,
+                num_grasps=num_grasps,
+                table_z_m=scene.table_height_m,
+                demo_id=demo.demo_id,
+            )
+            _, held = grasp_and_count(client, scene, job.spec.object_name, request, timeout_s)
+        except LensdffError:
+            tally.errors += 1
+        tally.held += held
+        tally.grasps += num_grasps
+        tally.targets += 1
+        tally.layouts.add(job.layout)
+        if progress is not None:
+            progress(tally, held)
+
+
 def validate_demos(
     client: Client,
     demos: Sequence[DemoSummary],
@@ -140,44 +244,23 @@ def validate_demos(
     num_grasps: int = 10,
     layouts: Sequence[int] = VALIDATION_LAYOUTS,
     min_grasps: int = MIN_VALIDATION_GRASPS,
+    standard_errors: float = SEPARATION_STANDARD_ERRORS,
     timeout_s: float = 300.0,
     progress: Callable[[Tally, int], None] | None = None,
+    more: Callable[[int], None] | None = None,
 ) -> dict[str, Tally]:
-    """demo_id -> its tally over the validation targets (`jobs_for`); `progress(tally,
-    held)` after each request. A failed request (e.g. the object not found in any view)
-    counts its grasps as not held, as the benchmark does."""
+    """demo_id -> its tally over the validation targets (`jobs_for`), then over the rounds
+    of `separating_jobs` while some are too close to tell apart; `progress(tally, held)`
+    after each request, `more(requests)` before each extra round. A failed request (e.g.
+    the object not found in any view) counts its grasps as not held, as the benchmark does."""
     tallies = {d.demo_id: Tally(d) for d in demos}
-    for job in jobs_for(demos, layouts, num_grasps=num_grasps, min_grasps=min_grasps):
-        scene = scene_of(
-            client, job.scene.seed + LAYOUT_SEED_STEP * job.layout, list(job.scene.objects)
-        )
-        views = client.request(
-            "evaluator",
-            "observe",
-            ObserveRequest(scene=scene, view_set="test", target=job.spec.object_name),
-            timeout_s=timeout_s,
-        )
-        assert isinstance(views, ObserveReply)
-        for demo in job.demos:
-            tally = tallies[demo.demo_id]
-            held = 0
-            try:
-                request = GraspRequest(
-                    prompt=job.spec.prompt,
-                    primitive=job.spec.primitive,  # type: ignore[arg-type]
-                    observations=views.observations,
-                    num_grasps=num_grasps,
-                    table_z_m=scene.table_height_m,
-                    demo_id=demo.demo_id,
-                )
-                _, held = grasp_and_count(client, scene, job.spec.object_name, request, timeout_s)
-            except LensdffError:
-                tally.errors += 1
-            tally.held += held
-            tally.grasps += num_grasps
-            tally.targets += 1
-            if progress is not None:
-                progress(tally, held)
+    jobs = jobs_for(demos, layouts, num_grasps=num_grasps, min_grasps=min_grasps)
+    while jobs:
+        for job in jobs:
+            _validate_job(client, job, tallies, num_grasps, timeout_s, progress)
+        jobs = separating_jobs(tallies, num_grasps, standard_errors)
+        if jobs and more is not None:
+            more(sum(len(job.demos) for job in jobs))
     return tallies
 
 
@@ -187,8 +270,10 @@ def run_validation(
     num_grasps: int,
     layouts: tuple[int, ...],
     min_grasps: int = MIN_VALIDATION_GRASPS,
+    standard_errors: float = SEPARATION_STANDARD_ERRORS,
 ) -> dict[str, Tally]:
-    """`validate_demos` with a progress bar over the requests."""
+    """`validate_demos` with a progress bar over the requests (extended by each round for
+    demos too close to tell apart)."""
     jobs = jobs_for(demos, layouts, num_grasps=num_grasps, min_grasps=min_grasps)
     total = sum(len(job.demos) for job in jobs)
     with tqdm(total=total, desc="validating demos", unit="request") as bar:
@@ -197,13 +282,19 @@ def run_validation(
             bar.set_postfix_str(f"{tally.demo.demo_id} held {held}/{num_grasps}")
             bar.update()
 
+        def extend(requests: int) -> None:
+            bar.total += requests
+            bar.refresh()
+
         return validate_demos(
             client,
             demos,
             num_grasps=num_grasps,
             layouts=layouts,
             min_grasps=min_grasps,
+            standard_errors=standard_errors,
             progress=update,
+            more=extend,
         )
 
 
@@ -231,12 +322,13 @@ def needing_validation(demos: Sequence[DemoSummary]) -> list[DemoSummary]:
 
 
 def tally_table(tallies: dict[str, Tally]) -> str:
-    lines = [f"{'demo':<36} {'primitive':<12} {'held':>5} {'grasps':>7} {'rate':>7}"]
-    for tally in sorted(tallies.values(), key=lambda t: (t.demo.primitive, -t.held)):
-        rate = f"{100 * tally.held / tally.grasps:5.1f} %" if tally.grasps else "      -"
+    lines = [f"{'demo':<36} {'primitive':<12} {'held':>5} {'grasps':>7} {'rate':>7} {'layouts':>7}"]
+    for tally in sorted(tallies.values(), key=lambda t: (t.demo.primitive, -t.rate)):
+        rate = f"{100 * tally.rate:5.1f} %" if tally.grasps else "      -"
         lines.append(
             f"{tally.demo.demo_id:<36} {tally.demo.primitive:<12} {tally.held:>5} "
-            f"{tally.grasps:>7} {rate:>7}" + (f"  ({tally.errors} failed)" if tally.errors else "")
+            f"{tally.grasps:>7} {rate:>7} {len(tally.layouts):>7}"
+            + (f"  ({tally.errors} failed)" if tally.errors else "")
         )
     return "\n".join(lines)
 

@@ -118,3 +118,88 @@ def test_the_tally_chart_is_a_png_with_a_bar_per_measured_demo(tmp_path):
     table = tally_table(tallies).splitlines()
     assert table[1].startswith("c ") and "-" in table[1]  # hook first, no rate
     assert table[2].startswith("b ") and "62.5 %" in table[2]
+
+
+def _tripod_tallies(held: dict[str, int], grasps: int, layouts: set[int]):
+    from lensdff.shared.pipeline.validation import Tally
+
+    objects = {"bowl": "bowl", "water": "water bottle", "mug": "mug"}
+    return {
+        name: Tally(
+            _demo(name, objects[name], "tripod"), held=h, grasps=grasps, layouts=set(layouts)
+        )
+        for name, h in held.items()
+    }
+
+
+def test_demos_within_a_standard_error_of_the_leader_are_too_close_to_tell_apart():
+    from lensdff.shared.pipeline.validation import close_to_leader, rate_gap_standard_error
+
+    tallies = _tripod_tallies({"water": 61, "bowl": 64, "mug": 45}, 120, {0, 1, 2})
+    pooled = 125 / 240
+    se = rate_gap_standard_error(tallies["bowl"], tallies["water"])
+    assert se == pytest.approx((pooled * (1 - pooled) * 2 / 120) ** 0.5)
+    # 3 grasps of 120 is 0.4 standard errors; the mug's 19 fewer are 2.4.
+    assert [t.demo.demo_id for t in close_to_leader(list(tallies.values()), 1.0)] == [
+        "bowl",
+        "water",
+    ]
+    assert close_to_leader(list(tallies.values()), 0.0) == []
+    apart = _tripod_tallies({"water": 88, "bowl": 60}, 160, {0, 1})
+    assert close_to_leader(list(apart.values()), 1.0) == []
+    alone = _tripod_tallies({"water": 10, "bowl": 0}, 120, {0})
+    alone["bowl"].grasps = 0  # never measured: not a contender
+    assert close_to_leader(list(alone.values()), 1.0) == []
+
+
+def test_close_demos_get_the_next_layout_together_until_none_is_left():
+    from lensdff.shared.pipeline.validation import separating_jobs
+
+    tallies = _tripod_tallies({"water": 61, "bowl": 64, "mug": 45}, 120, {0, 1, 2})
+    jobs = separating_jobs(tallies, num_grasps=10, standard_errors=1.0)
+    tripod_specs = [spec for _, spec in demo_specs() if spec.primitive == "tripod"]
+    assert {job.layout for job in jobs} == {3} and len(jobs) == len(tripod_specs)
+    for job in jobs:
+        assert {d.demo_id for d in job.demos} <= {"bowl", "water"}
+        assert all(d.object_name != job.spec.object_name for d in job.demos)
+    last = _tripod_tallies({"water": 61, "bowl": 64}, 120, {MAX_VALIDATION_LAYOUT})
+    assert separating_jobs(last, num_grasps=10, standard_errors=1.0) == []
+
+
+def test_validation_adds_rounds_only_while_the_leaders_are_too_close(monkeypatch):
+    from lensdff.shared.pipeline import validation
+
+    rates = {}  # demo_id -> held of 10 per request
+
+    def fake_job(client, job, tallies, num_grasps, timeout_s, progress):
+        for demo in job.demos:
+            tally = tallies[demo.demo_id]
+            tally.held += rates[demo.demo_id]
+            tally.grasps += num_grasps
+            tally.layouts.add(job.layout)
+
+    monkeypatch.setattr(validation, "_validate_job", fake_job)
+    bowl, water = _demo("bowl", "bowl", "tripod"), _demo("water", "water bottle", "tripod")
+    rounds: list[int] = []
+
+    rates.update(bowl=5, water=5)  # a true tie: every layout there is
+    tied = validation.validate_demos(object(), [bowl, water], layouts=(0, 1), more=rounds.append)
+    assert tied["bowl"].layouts == set(range(MAX_VALIDATION_LAYOUT + 1)) == tied["water"].layouts
+    assert len(rounds) == MAX_VALIDATION_LAYOUT + 1 - 3  # the 100-grasp minimum gave 0-2
+
+    rates.update(bowl=7, water=4)  # apart after the first layouts: no extra round
+    rounds.clear()
+    apart = validation.validate_demos(object(), [bowl, water], layouts=(0, 1), more=rounds.append)
+    assert rounds == [] and apart["bowl"].layouts == {0, 1, 2}
+    rates.update(bowl=5, water=5)  # tied, but the extra rounds turned off
+    off = validation.validate_demos(object(), [bowl, water], layouts=(0, 1), standard_errors=0)
+    assert off["water"].layouts == {0, 1, 2}
+
+
+def test_separate_argument():
+    from lensdff.shared.pipeline.tune import standard_errors_arg
+
+    assert standard_errors_arg("1.5") == 1.5 and standard_errors_arg("0") == 0.0
+    for bad in ("-1", "nan", "inf", "x"):
+        with pytest.raises(argparse.ArgumentTypeError, match="--separate"):
+            standard_errors_arg(bad)
