@@ -195,6 +195,10 @@ def test_validation_adds_rounds_only_while_the_leaders_are_too_close(monkeypatch
     off = validation.validate_demos(object(), [bowl, water], layouts=(0, 1), standard_errors=0)
     assert off["water"].layouts == {0, 1, 2}
 
+    # `lensdff tune demos` (its progress bar grown by each round) runs the same rounds.
+    bar = validation.run_validation(object(), [bowl, water], num_grasps=10, layouts=(0, 1))
+    assert bar["bowl"].grasps == 40 * (MAX_VALIDATION_LAYOUT + 1)
+
 
 def test_separate_argument():
     from lensdff.shared.pipeline.tune import standard_errors_arg
