@@ -342,12 +342,12 @@ def tally_chart(tallies: dict[str, Tally], path: Path) -> Path:
 
     rows = sorted(
         (t for t in tallies.values() if t.grasps),
-        key=lambda t: (t.demo.primitive, -t.held / t.grasps),
+        key=lambda t: (t.demo.primitive, -t.rate),
     )
     primitives = sorted({t.demo.primitive for t in rows})
     colours = {p: plt.get_cmap("tab10")(k) for k, p in enumerate(primitives)}
     fig, ax = plt.subplots(figsize=(7, 0.32 * len(rows) + 1.2), dpi=120)
-    rates = [100 * t.held / t.grasps for t in rows]
+    rates = [100 * t.rate for t in rows]
     ax.barh(range(len(rows)), rates, color=[colours[t.demo.primitive] for t in rows])
     for k, tally in enumerate(rows):
         ax.text(rates[k] + 1, k, f"{tally.held}/{tally.grasps}", va="center", fontsize=7)
