@@ -231,7 +231,8 @@ def field_replies(draw: st.DrawFn) -> m.FieldReply:
 
 @st.composite
 def sample_requests(draw: st.DrawFn) -> m.SampleRequest:
-    n = draw(st.integers(1, 12))
+    # Either side of the sampler's 20-point minimum: refused, or sampled.
+    n = draw(st.integers(1, 40))
     return m.SampleRequest(
         primitive=draw(primitives),
         points_world=draw(float_array("float32", (n, 3))),

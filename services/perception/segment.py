@@ -36,6 +36,7 @@ from lensdff.shared.errors import BadRequestError, NotFoundError
 from lensdff.shared.geometry import backproject, voxel_indices
 from lensdff.shared.messages import check_rigid
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +81,12 @@ class SegmentConfig:
     # within `merge_gap_px` of the winner's in the image.
     merge_score_ratio: float = 0.6
     merge_gap_px: int = 3
+    # A touching candidate this close to a member in 3D (nearest points) joins whatever it
+    # scores: clustering splits a thin junction (a screwdriver's shaft from its handle, 9-13
+    # mm apart on the voxel grid), while distinct objects stand at least 15 mm apart
+    # (`PLACEMENT.gap_m`; 16.3 mm the least measured between two objects' clusters in the
+    # wrist views of test layouts 64-83). 0 turns this off.
+    join_gap_m: float = 0.012
     # (the perception service passes `PerceptionConfig.select_threshold`)
     score_max_pixels: int = 1024  # a candidate's score pools at most this many of its pixels
     # -- output cloud
@@ -563,32 +570,61 @@ def _merge_parts(
     config: SegmentConfig,
     eligible: Callable[[int], bool] | None = None,
 ) -> list[int]:
-    """The winner and every candidate that scores at least `merge_score_ratio` of it (and
-    is `eligible`, when given) and whose mask touches a member's mask in the image (within
-    `merge_gap_px`), grown transitively. Occlusion splits one object at a depth jump, so
-    the pieces are far apart in 3D but adjacent in the image."""
+    """The winner and the candidates that join it, grown transitively. A candidate joins
+    when its mask touches a member's in the image (within `merge_gap_px`) and either
+
+    - it scores at least `merge_score_ratio` of the winner (and is `eligible`, when given)
+      and touches the winner or another member that joined by its score: occlusion splits
+      one object at a depth jump, so the pieces are far apart in 3D but adjacent in the
+      image, and each must look like the prompt; or
+    - it comes within `join_gap_m` of a member in 3D, whatever it scores: a thin junction
+      splits one object into pieces near in 3D too, of which one may look nothing like the
+      prompt (a screwdriver's handle without its shaft).
+
+    A piece joined by nearness does not extend the reach of the score rule, so a
+    neighbour that only touches it (another object that happens to score well) stays out.
+    """
     from scipy.ndimage import binary_dilation
 
     floor = config.merge_score_ratio * scores[best]
-    pending = [
+    matching = {
         i
         for i in range(len(candidates))
         if i != best and scores[i] >= floor and (eligible is None or eligible(i))
-    ]
+    }
+    joins_near = config.join_gap_m > 0
+    pending = [i for i in range(len(candidates)) if i != best and (joins_near or i in matching)]
     members = [best]
     if not pending:
         return members
     structure = np.ones((2 * config.merge_gap_px + 1,) * 2, dtype=bool)
-    reach = binary_dilation(candidates[best].mask, structure)
+    reach_scored = binary_dilation(candidates[best].mask, structure)  # winner + scored joins
+    reach = reach_scored.copy()  # every member
+    trees = [cKDTree(candidates[best].points_world)]
+
+    def near(i: int) -> bool:
+        """Whether candidate i comes within `join_gap_m` of a member's points in 3D."""
+        points = candidates[i].points_world
+        return any(
+            np.isfinite(tree.query(points, k=1, distance_upper_bound=config.join_gap_m)[0]).any()
+            for tree in trees
+        )
+
     grown = True
     while grown and pending:
         grown = False
         for i in list(pending):
-            if (reach & candidates[i].mask).any():
-                members.append(i)
-                pending.remove(i)
-                reach |= binary_dilation(candidates[i].mask, structure)
-                grown = True
+            scored = i in matching and (reach_scored & candidates[i].mask).any()
+            if not scored and not (joins_near and (reach & candidates[i].mask).any() and near(i)):
+                continue
+            members.append(i)
+            pending.remove(i)
+            grown_mask = binary_dilation(candidates[i].mask, structure)
+            reach |= grown_mask
+            if scored:
+                reach_scored |= grown_mask
+            trees.append(cKDTree(candidates[i].points_world))
+            grown = True
     return members
 
 

@@ -285,6 +285,14 @@ class PlannerService(Service):
             skipped.append(f"view {index}: {error.message}")
             return None
         assert isinstance(reply, PerceiveReply)
+        found, needed = len(reply.cloud.points_world), self.config.sampler.min_points
+        if found < needed:
+            # Too little of the object to grasp from this view: take the next one.
+            skipped.append(
+                f"view {index}: the object's cloud has {found} points, fewer than the "
+                f"{needed} grasping needs"
+            )
+            return None
         return reply
 
     def _perceive(

@@ -78,6 +78,10 @@ class SamplerConfig:
     min_side_alignment: float = 0.3  # |longest side . y| needed, else use the next side
     normal_radius_m: float = 0.015  # open3d normal estimation: search radius
     normal_max_neighbours: int = 30
+    # Fewer object points than this are no surface to grasp (normals, sides and thickness
+    # come from point neighbourhoods): 20 points of the 3 mm voxel cloud cover about 2 cm2,
+    # the seen side of a 1 cm object.
+    min_points: int = 20
     table_clearance_m: float = 0.005  # pre-shape hand points must stay this far above
     max_draw_rounds: int = 20  # rejection rounds for the table check
     hand_points: int = 512  # surface points used for the table check
@@ -339,6 +343,12 @@ def sample_grasps(
     the remainder (logged).
     """
     points_world = check_cloud(points_world)
+    if len(points_world) < config.min_points:
+        raise BadRequestError(
+            f"the object cloud has {len(points_world)} points; grasping needs at least "
+            f"{config.min_points} (a surface to estimate normals and sides on): give more of "
+            "the object, or a smaller voxel size"
+        )
     check_primitive(primitive)
     if n < 1:
         raise BadRequestError(f"the number of grasps n must be at least 1, got {n}")

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from lensdff.perception.config import DEFAULT_THRESHOLDS
 from lensdff.perception.embedded import load_embedded_backend
-from lensdff.perception.segment import segment
+from lensdff.perception.segment import DEFAULT_CONFIG, segment
 from lensdff.perception.service import library_category_check
 from lensdff.shared.errors import NotFoundError
 from lensdff.shared.sim.camera import render_ground_truth_mask, render_observation, test_views
@@ -147,3 +149,25 @@ def test_a_neighbour_of_another_category_is_not_merged_in(backend, category_chec
         category_check=category_check,
     )
     assert _iou(checked.mask, truth) >= 0.9
+
+
+def test_a_screwdriver_split_at_its_shaft_is_joined_back(backend, category_check) -> None:  # type: ignore[no-untyped-def]
+    # Scene 2002's layout 80 (not a benchmark layout): clustering cuts the thin shaft from
+    # the handle, 9-13 mm apart on the voxel grid. The shaft alone wins "the screwdriver";
+    # the handle alone does not look like one, so only its nearness in 3D joins it.
+    _, view, truth = _view(10002, "screwdriver", ["potted meat can", "screwdriver", "teddy bear"])
+    arrays = (view.rgb, view.depth_m, view.K, view.T_world_camera)
+    feature = backend.encode_text(["the screwdriver"])[0]
+    threshold = DEFAULT_THRESHOLDS["embedded"]
+    unjoined = replace(DEFAULT_CONFIG, join_gap_m=0.0)
+    shaft = segment(
+        *arrays,
+        feature,
+        backend,
+        config=unjoined,
+        threshold=threshold,
+        category_check=category_check,
+    )
+    assert _iou(shaft.mask, truth) < 0.5
+    whole = segment(*arrays, feature, backend, threshold=threshold, category_check=category_check)
+    assert _iou(whole.mask, truth) >= 0.9

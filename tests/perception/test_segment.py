@@ -588,3 +588,60 @@ def test_the_category_check_setting() -> None:
     assert PerceptionConfig.from_env(env=clip_on).checks_category
     with pytest.raises(ValueError, match="must be on or off"):
         PerceptionConfig.from_env(env={"LENSDFF_CATEGORY_CHECK": "maybe"})
+
+
+def _piece(columns: slice, x0_m: float, length_m: float = 0.02) -> Candidate:
+    """A 10-row image strip over `columns` whose points run along world x from x0_m."""
+    mask = np.zeros((40, 80), dtype=bool)
+    mask[10:20, columns] = True
+    vs, us = np.nonzero(mask)
+    points = np.stack(
+        [
+            x0_m + length_m * (us - us.min()) / max(1, us.max() - us.min()),
+            0.001 * vs,
+            0.05 + 0 * vs,
+        ],
+        axis=1,
+    )
+    box = (int(us.min()), int(vs.min()), int(us.max()) + 1, int(vs.max()) + 1)
+    return Candidate(mask, box, np.stack([us, vs], axis=1).astype(np.int32), points)
+
+
+def test_a_touching_piece_near_in_3d_joins_whatever_it_scores() -> None:
+    from lensdff.perception.segment import _merge_parts
+
+    winner = _piece(slice(10, 20), 0.0)
+    near = _piece(slice(20, 30), 0.02 + 0.008)  # 8 mm past the winner's end
+    far = _piece(slice(20, 30), 0.02 + 0.05)  # touches in the image, 5 cm behind in 3D
+    apart = _piece(slice(50, 60), 0.02 + 0.008)  # near in 3D, away in the image
+    candidates, scores = [winner, near, far, apart], [0.5, 0.0, 0.0, 0.0]
+    assert DEFAULT_CONFIG.join_gap_m > 0.008
+    assert _merge_parts(candidates, scores, 0, 0.1, DEFAULT_CONFIG) == [0, 1]
+    # Transitively: a piece near the joined one, not the winner, joins too.
+    chained = _piece(slice(30, 40), 0.02 + 0.008 + 0.02 + 0.008)
+    assert _merge_parts([winner, near, chained], [0.5, 0.0, 0.0], 0, 0.1, DEFAULT_CONFIG) == [
+        0,
+        1,
+        2,
+    ]
+    off = replace(DEFAULT_CONFIG, join_gap_m=0.0)
+    assert _merge_parts(candidates, scores, 0, 0.1, off) == [0]
+    # A far piece still joins by its score (an occlusion split), as before.
+    assert _merge_parts(candidates, [0.5, 0.0, 0.4, 0.0], 0, 0.1, off) == [0, 2]
+
+
+def test_a_piece_joined_by_nearness_does_not_extend_the_score_rule() -> None:
+    from lensdff.perception.segment import _merge_parts
+
+    winner = _piece(slice(10, 20), 0.0)
+    near = _piece(slice(20, 30), 0.02 + 0.008)
+    # Scores well but is another object: touches only the near piece, 5 cm behind it.
+    beyond = _piece(slice(30, 40), 0.1)
+    assert _merge_parts([winner, near, beyond], [0.5, 0.0, 0.45], 0, 0.1, DEFAULT_CONFIG) == [0, 1]
+    # Touching the winner itself, the same score joins it.
+    beside = _piece(slice(0, 10), 0.1)
+    assert _merge_parts([winner, near, beside], [0.5, 0.0, 0.45], 0, 0.1, DEFAULT_CONFIG) == [
+        0,
+        1,
+        2,
+    ]

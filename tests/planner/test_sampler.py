@@ -210,12 +210,13 @@ def test_sampling_without_normals_estimates_them() -> None:
     ("points", "normals", "primitive", "n", "match"),
     [
         (np.zeros((0, 3)), None, "pinch", 4, "empty"),
-        (np.zeros((10, 2)), None, "pinch", 4, r"shape \(N, 3\)"),
-        (np.full((10, 3), np.nan), None, "pinch", 4, "NaN"),
-        (np.zeros((10, 3)), np.ones((9, 3)), "pinch", 4, "normals"),
-        (np.zeros((10, 3)), np.zeros((10, 3)), "pinch", 4, "zero-length"),
-        (np.zeros((10, 3)), None, "power", 4, "unknown grasp primitive"),
-        (np.zeros((10, 3)), None, "pinch", 0, "at least 1"),
+        (np.random.default_rng(0).normal(size=(19, 3)), None, "pinch", 4, "19 points; .* 20"),
+        (np.zeros((30, 2)), None, "pinch", 4, r"shape \(N, 3\)"),
+        (np.full((30, 3), np.nan), None, "pinch", 4, "NaN"),
+        (np.zeros((30, 3)), np.ones((29, 3)), "pinch", 4, r"normals have shape \(29, 3\)"),
+        (np.zeros((30, 3)), np.zeros((30, 3)), "pinch", 4, "zero-length"),
+        (np.zeros((30, 3)), None, "power", 4, "unknown grasp primitive"),
+        (np.zeros((30, 3)), None, "pinch", 0, "at least 1"),
     ],
 )
 def test_bad_input_is_a_bad_request(points, normals, primitive, n, match) -> None:
