@@ -584,8 +584,6 @@ def _merge_parts(
     A piece joined by nearness does not extend the reach of the score rule, so a
     neighbour that only touches it (another object that happens to score well) stays out.
     """
-    from scipy.ndimage import binary_dilation
-
     floor = config.merge_score_ratio * scores[best]
     matching = {
         i
@@ -595,35 +593,58 @@ def _merge_parts(
     joins_near = config.join_gap_m > 0
     pending = [i for i in range(len(candidates)) if i != best and (joins_near or i in matching)]
     members = [best]
-    if not pending:
-        return members
-    structure = np.ones((2 * config.merge_gap_px + 1,) * 2, dtype=bool)
-    reach_scored = binary_dilation(candidates[best].mask, structure)  # winner + scored joins
-    reach = reach_scored.copy()  # every member
-    trees = [cKDTree(candidates[best].points_world)]
+    scored_members = [best]  # the winner and those that joined by their score
+    gap_px = config.merge_gap_px
+    structure = np.ones((2 * gap_px + 1,) * 2, dtype=bool)
 
-    def near(i: int) -> bool:
-        """Whether candidate i comes within `join_gap_m` of a member's points in 3D."""
-        points = candidates[i].points_world
-        return any(
-            np.isfinite(tree.query(points, k=1, distance_upper_bound=config.join_gap_m)[0]).any()
-            for tree in trees
+    def touches(i: int, j: int) -> bool:
+        """Whether candidate i's mask comes within `merge_gap_px` of candidate j's."""
+        (ax0, ay0, ax1, ay1), (bx0, by0, bx1, by1) = (
+            candidates[i].bbox_xyxy,
+            candidates[j].bbox_xyxy,
         )
+        x0, y0 = max(ax0, bx0 - gap_px), max(ay0, by0 - gap_px)
+        x1, y1 = min(ax1, bx1 + gap_px), min(ay1, by1 + gap_px)
+        if x0 >= x1 or y0 >= y1:
+            return False  # the boxes are farther apart than the gap
+        # j's mask dilated by the gap, on the window where i's box meets j's padded box.
+        padded = candidates[j].mask[
+            max(y0 - gap_px, 0) : y1 + gap_px, max(x0 - gap_px, 0) : x1 + gap_px
+        ]
+        grown = ndimage.binary_dilation(padded, structure)
+        window = grown[y0 - max(y0 - gap_px, 0) :, x0 - max(x0 - gap_px, 0) :][: y1 - y0, : x1 - x0]
+        return bool((window & candidates[i].mask[y0:y1, x0:x1]).any())
+
+    def near(i: int, j: int) -> bool:
+        """Whether candidate i comes within `join_gap_m` of candidate j in 3D."""
+        a, b = candidates[i].points_world, candidates[j].points_world
+        gap = config.join_gap_m
+        # Only the points of each within the gap of the other's box can be that close.
+        a = a[np.all((a >= b.min(axis=0) - gap) & (a <= b.max(axis=0) + gap), axis=1)]
+        if len(a) == 0:
+            return False
+        b = b[np.all((b >= a.min(axis=0) - gap) & (b <= a.max(axis=0) + gap), axis=1)]
+        if len(b) == 0:
+            return False
+        small, large = (a, b) if len(a) <= len(b) else (b, a)
+        distance, _ = cKDTree(small).query(large, k=1, distance_upper_bound=gap)
+        return bool(np.isfinite(distance).any())
 
     grown = True
     while grown and pending:
         grown = False
         for i in list(pending):
-            scored = i in matching and (reach_scored & candidates[i].mask).any()
-            if not scored and not (joins_near and (reach & candidates[i].mask).any() and near(i)):
+            scored = i in matching and any(touches(i, j) for j in scored_members)
+            if not scored and not (
+                joins_near
+                and any(touches(i, j) for j in members)
+                and any(near(i, j) for j in members)
+            ):
                 continue
             members.append(i)
-            pending.remove(i)
-            grown_mask = binary_dilation(candidates[i].mask, structure)
-            reach |= grown_mask
             if scored:
-                reach_scored |= grown_mask
-            trees.append(cKDTree(candidates[i].points_world))
+                scored_members.append(i)
+            pending.remove(i)
             grown = True
     return members
 
