@@ -27,6 +27,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import cache
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -597,6 +598,8 @@ def _merge_parts(
     gap_px = config.merge_gap_px
     structure = np.ones((2 * gap_px + 1,) * 2, dtype=bool)
 
+    # Pure in (i, j) and asked again on every pass of the growth loop: computed once.
+    @cache
     def touches(i: int, j: int) -> bool:
         """Whether candidate i's mask comes within `merge_gap_px` of candidate j's."""
         (ax0, ay0, ax1, ay1), (bx0, by0, bx1, by1) = (
@@ -607,14 +610,14 @@ def _merge_parts(
         x1, y1 = min(ax1, bx1 + gap_px), min(ay1, by1 + gap_px)
         if x0 >= x1 or y0 >= y1:
             return False  # the boxes are farther apart than the gap
-        # j's mask dilated by the gap, on the window where i's box meets j's padded box.
-        padded = candidates[j].mask[
-            max(y0 - gap_px, 0) : y1 + gap_px, max(x0 - gap_px, 0) : x1 + gap_px
-        ]
-        grown = ndimage.binary_dilation(padded, structure)
-        window = grown[y0 - max(y0 - gap_px, 0) :, x0 - max(x0 - gap_px, 0) :][: y1 - y0, : x1 - x0]
-        return bool((window & candidates[i].mask[y0:y1, x0:x1]).any())
+        # j's mask dilated by the gap on the window where i's box meets j's padded box,
+        # from a crop padded by the gap so that the dilation sees every pixel it needs.
+        py0, px0 = max(y0 - gap_px, 0), max(x0 - gap_px, 0)
+        padded = candidates[j].mask[py0 : y1 + gap_px, px0 : x1 + gap_px]
+        grown = ndimage.binary_dilation(padded, structure)[y0 - py0 : y1 - py0, x0 - px0 : x1 - px0]
+        return bool((grown & candidates[i].mask[y0:y1, x0:x1]).any())
 
+    @cache
     def near(i: int, j: int) -> bool:
         """Whether candidate i comes within `join_gap_m` of candidate j in 3D."""
         a, b = candidates[i].points_world, candidates[j].points_world
