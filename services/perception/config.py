@@ -47,7 +47,9 @@ DEFAULT_THRESHOLDS = {"embedded": 0.15, "clip": 0.15}
 # agreement; the named figures here score the winning cluster before parts are merged).
 # The first setting, the default, costs nothing on present objects; through
 # benchmarks/perception.py (seeds 1-30, the whole `segment`): named 96.6 %, paraphrase
-# 85.9 % (as without the check), absent accepted 18.0 % (40.0 % without). CLIP's is off by
+# 85.9 % (as without the check), absent accepted 18.0 % (40.0 % without). Since pieces
+# split at a thin junction are joined (`SegmentConfig.join_gap_m`), the same benchmark
+# gives named 98.3 %, paraphrase 89.1 %, absent 17.9 % (docs/benchmark.md). CLIP's is off by
 # default: CLIP is open-vocabulary, and a check against the library's names would refuse
 # objects the library does not know.
 CATEGORY_CHECK_DEFAULTS = {"embedded": True, "clip": False}
