@@ -176,7 +176,7 @@ class Client:
         self,
         service: str,
         verb: str,
-        payload: bytes,
+        payload: bytes | bytearray,
         *,
         encoding: str | None = None,
         timeout_s: float = DEFAULT_TIMEOUT_S,

@@ -657,9 +657,10 @@ class DemoStore:
         """
         validate_demo_id(demo_id)
         with self._lock:
-            (record,) = self._read(self._conn, [demo_id]) or [None]
-        if record is None:
+            records = self._read(self._conn, [demo_id])
+        if not records:
             raise NotFoundError(f"no demo {demo_id!r} in the store")
+        (record,) = records
         if check_backend:
             self._check_backend(record.backend, record.feature_dim, demo_id)
         return record

@@ -471,16 +471,16 @@ class GeometricSegmenter:
         config = self.config
         height, width = view.shape
         n_pixels = height * width
-        label_image = np.full(n_pixels, -1, dtype=np.int32)
-        label_image[flat[object_index]] = labels
-        label_image = label_image.reshape(height, width)
+        label_flat = np.full(n_pixels, -1, dtype=np.int32)
+        label_flat[flat[object_index]] = labels
+        label_image = label_flat.reshape(height, width)
         # Fillable hole pixels: no depth, flying, or above the table but unclustered.
         on_table = np.zeros(n_pixels, dtype=bool)
         on_table[flat[~above & ~flying[flat]]] = True
         fillable = ~on_table.reshape(height, width)
-        point_row = np.full(n_pixels, -1, dtype=np.int64)
-        point_row[flat[object_index]] = object_index
-        point_row = point_row.reshape(height, width)
+        point_row_flat = np.full(n_pixels, -1, dtype=np.int64)
+        point_row_flat[flat[object_index]] = object_index
+        point_row = point_row_flat.reshape(height, width)
 
         candidates: list[Candidate] = []
         slices = ndimage.find_objects(label_image + 1)  # slices[k]: cluster label k

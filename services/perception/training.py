@@ -652,9 +652,9 @@ def evaluate_backend(
                 rgb = render_observation(client_id, T_world_camera).rgb
                 whole = truth.mask(category)
                 box = padded_box(_box_of(whole), padding_fraction, min_pad_px, rgb.shape)
-                features = backend.encode_crop(rgb, box)
-                hit = _mean_similarity(features, handle, text) > _mean_similarity(
-                    features, rest, text
+                crop_features = backend.encode_crop(rgb, box)
+                hit = _mean_similarity(crop_features, handle, text) > _mean_similarity(
+                    crop_features, rest, text
                 )
                 parts[category]["hits"] += int(hit)
                 parts[category]["total"] += 1

@@ -69,7 +69,7 @@ from lensdff.shared.hand.params import (
 from lensdff.shared.hand.primitives import joints_from_command, primitive_mapping
 from lensdff.shared.hand.structure import PALM_ORIGIN_BASE_M
 from lensdff.shared.hand.surface import pose_points
-from lensdff.shared.messages import Grasp
+from lensdff.shared.messages import Grasp, Primitive
 from scipy.spatial import cKDTree
 
 logger = logging.getLogger(__name__)
@@ -184,7 +184,7 @@ class DemoGrasp:
 class PlannedGrasp:
     """One ranked grasp. Energies are None for sampler-only grasps."""
 
-    primitive: str
+    primitive: Primitive
     T_world_palm: np.ndarray  # (4, 4) float64, palm grasp frame in world
     joints_pre: np.ndarray  # (15,) rad, the pre-shape the hand opens to first
     joints: np.ndarray  # (15,) rad, the optimised (contact) joints
@@ -399,6 +399,7 @@ class HandPoints:
 
     def _fingers_table(self, command: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
         """command (B, k) -> finger points (B, F, 3) base frame, interpolated in `table`."""
+        assert self.steps is not None, "no FK table"
         scaled = command.clamp(0.0, 1.0).index_select(1, self.column) * self.steps  # (B, F)
         lower = scaled.detach().floor().clamp(0, self.steps - 1)
         fraction = (scaled - lower)[..., None]
@@ -418,6 +419,7 @@ class HandPoints:
             return self.open_planes_base.expand(len(command), -1, -1)
         if self.preshape_table is not None:
             return self.base_planes_of_fingers(self._fingers_table(command, self.preshape_table))
+        assert joints is not None, "without an FK table the pre-shape is read from the joints"
         closing, open_joints = self.closing.to(joints.dtype), self.open_joints.to(joints.dtype)
         opened = joints - self.preshape_open_rad * closing
         pre = torch.where(
@@ -453,6 +455,7 @@ class HandPoints:
         """command (B, k), its joints (B, 15) or None -> points (B, 3, M) in the hand
         base frame, palm points first."""
         if self.steps is None:
+            assert joints is not None, "without an FK table the points are read from the joints"
             return self.base_planes_of_fingers(self._fingers_fk(joints))
         return self.base_planes_of_fingers(self._fingers_table(command, self.table))
 
@@ -484,7 +487,7 @@ class _Problem:
         scene_points: np.ndarray | None,
     ):
         self.config = config
-        self.primitive = primitive
+        self.primitive = check_primitive(primitive)
         self.hand = HandPoints(config, primitive)
         self.test = FieldReader(test_field, config.features)
         self.rank_one = demo_field.rank_one and test_field.rank_one
@@ -818,7 +821,7 @@ def sample_only(
     `contact_push_rad` (the sampler knows no contact); pre-shape: the sampled joints."""
     if not isinstance(test_field, Field):
         raise BadRequestError(f"test_field must be a Field, got {type(test_field).__name__}")
-    check_primitive(primitive)
+    primitive = check_primitive(primitive)
     grasps = sample_grasps(
         test_field.points,
         test_field.normals,

@@ -17,6 +17,7 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import fields, replace
+from typing import Any
 
 import numpy as np
 from lensdff.planner.obstacles import obstacle_points
@@ -64,7 +65,7 @@ def planner_config_from_env(env: dict[str, str] | None = None) -> PlannerConfig:
     LENSDFF_PLANNER_PRESHAPE_OPEN_PRIMITIVES=tripod,hook."""
     env = dict(os.environ) if env is None else env
     defaults = PlannerConfig()
-    overrides: dict[str, object] = {}
+    overrides: dict[str, Any] = {}  # field name -> value of that field's type
     for item in fields(PlannerConfig):
         variable = f"LENSDFF_PLANNER_{item.name.upper()}"
         value = env.get(variable)

@@ -133,12 +133,16 @@ class Field:
     @property
     def dim(self) -> int:
         """D, the feature dimension."""
-        return int(len(self.direction) if self.direction is not None else self.features.shape[1])
+        if self.direction is not None:
+            return len(self.direction)
+        assert self.features is not None  # __post_init__: one of the forms is given
+        return int(self.features.shape[1])
 
     def dense_features(self) -> np.ndarray:
         """(N, D) float32 features: the raw ones if given, else scalars * direction."""
         if self.features is not None:
             return self.features
+        assert self.scalars is not None and self.direction is not None  # __post_init__
         return self.scalars[:, None] * self.direction[None, :]
 
 

@@ -31,13 +31,14 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import torch
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.hand.model import hand_model
 from lensdff.shared.hand.primitives import joints_from_command_np, primitive_mapping
-from lensdff.shared.messages import PRIMITIVES
+from lensdff.shared.messages import PRIMITIVES, Primitive
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -123,13 +124,13 @@ def check_cloud(points: np.ndarray, name: str = "points") -> np.ndarray:
     return array
 
 
-def check_primitive(primitive: str) -> str:
+def check_primitive(primitive: str) -> Primitive:
     """The primitive's name, or BadRequestError listing the valid ones."""
     try:
         primitive_mapping(primitive)
     except ValueError as error:
         raise BadRequestError(str(error)) from None
-    return primitive
+    return cast(Primitive, primitive)
 
 
 # ---- geometry ---------------------------------------------------------------------------

@@ -26,6 +26,7 @@ import numpy as np
 from lensdff.shared.client import Client
 from lensdff.shared.config import runtime_settings
 from lensdff.shared.errors import BadRequestError
+from lensdff.shared.grasping.sampler import check_primitive
 from lensdff.shared.messages import (
     PRIMITIVES,
     RETRIEVAL_RULES,
@@ -111,8 +112,11 @@ def read_grasp(spec: dict[str, Any], primitive: str) -> Grasp:
             T = np.asarray(spec["T_world_palm"], dtype=np.float64)
         pre = np.asarray(spec.get("joints_pre_rad", open_joints(primitive)), dtype=np.float64)
         return Grasp(
-            primitive=primitive, T_world_palm=T, joints_pre_rad=pre, joints_target_rad=joints
-        )  # type: ignore[arg-type]
+            primitive=check_primitive(primitive),
+            T_world_palm=T,
+            joints_pre_rad=pre,
+            joints_target_rad=joints,
+        )
     except (KeyError, ValueError, TypeError) as error:
         raise BadRequestError(f"demo.json grasp: {error}") from None
 

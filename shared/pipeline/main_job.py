@@ -98,19 +98,19 @@ def ensure_demos(
     settings = RecordSettings(timeout_s=timeout_s)
     usable, backend = usable_demos(client, timeout_s)
     have = {(d.object_name, d.primitive, d.prompt) for d in usable}
-    have_primitives = {d.primitive for d in usable}
+    have_primitives: set[str] = {d.primitive for d in usable}
     wanted: list[tuple[DemoScene, DemoSpec]] = []
     notes = []
     remembered = 0
-    for scene, spec in demo_specs() if full else quick_first(demo_specs()):
+    for demo_scene, spec in demo_specs() if full else quick_first(demo_specs()):
         if (spec.object_name, spec.primitive, spec.prompt) in have:
             continue
         if not full and spec.primitive not in needed_primitives():
             continue
-        if failure_key(spec, scene.seed, str(backend), settings) in failures:
+        if failure_key(spec, demo_scene.seed, str(backend), settings) in failures:
             remembered += 1
             continue
-        wanted.append((scene, spec))
+        wanted.append((demo_scene, spec))
     if remembered:
         notes.append(
             f"skipped {remembered} demo specs that found no holding grasp before "

@@ -10,6 +10,7 @@ import html
 import os
 import platform
 import statistics
+from collections.abc import Sequence
 from itertools import pairwise
 from pathlib import Path
 
@@ -266,7 +267,7 @@ def findings(result: BenchmarkResult) -> list[str]:
 
 
 def _ablation(
-    held: dict[str, float], title: str, steps: list[str]
+    held: dict[str, float], title: str, steps: Sequence[str]
 ) -> tuple[str, list[tuple[str, str]]]:
     """`steps`, in the paper's rising order -> "<title> (figures; paper ... %): " and the
     neighbouring pairs that do not rise here."""

@@ -100,11 +100,11 @@ def validate(client: Client, num_grasps: int, timeout_s: float = 300.0) -> list[
 
 def success_curve(outcomes: list[ValidationOutcome]) -> list[tuple[float, float]]:
     """(tau, fraction held > 3 s) over the grid, from the per-target own/fused outcomes."""
-    usable = [o for o in outcomes if o.error is None and o.similarity is not None]
-    total = sum(o.grasps for o in usable)
+    usable = [(o.similarity, o) for o in outcomes if o.error is None and o.similarity is not None]
+    total = sum(o.grasps for _, o in usable)
     curve = []
     for tau in TAU_GRID:
-        held = sum(o.held_own if o.similarity >= tau else o.held_fused for o in usable)  # type: ignore[operator]
+        held = sum(o.held_own if similarity >= tau else o.held_fused for similarity, o in usable)
         curve.append((tau, held / total if total else 0.0))
     return curve
 

@@ -174,10 +174,10 @@ def load_object(
         else:
             first_link_of_part[part_index] = len(visual_ids)
             part = model.parts[part_index]
-            visual = _part_visual_mesh(part.pieces)
-            visual.apply_translation(-origin)
+            part_mesh = _part_visual_mesh(part.pieces)
+            part_mesh.apply_translation(-origin)
             rgba = [c / 255.0 for c in part.colour_rgb] + [1.0]
-            visual_ids.append(_visual_shape(visual, rgba, client_id))
+            visual_ids.append(_visual_shape(part_mesh, rgba, client_id))
         axes, diagonal = _principal_frame(piece, float(piece_mass))
         link_frames.append(origin)
         inertial.append((center - origin, Rotation.from_matrix(axes).as_quat().tolist()))

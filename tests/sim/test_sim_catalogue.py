@@ -244,6 +244,29 @@ def test_articulated_urdf_is_refused(folder):
     assert "lamp.urdf" in str(caught.value)
 
 
+@pytest.mark.parametrize(
+    ("good", "bad", "expected"),
+    [
+        ('radius="0.008"', 'radius="thin"', "<cylinder radius='thin'> must be 1 finite number"),
+        ('length="0.1"', 'length="nan"', "<cylinder length='nan'> must be 1 finite number"),
+        ('<origin xyz="0 0 0.06"/>', '<origin xyz="0 0.06"/>', "<origin xyz='0 0.06'> must be 3"),
+        ('rgba="1 0 0 1"', 'rgba="red"', "<color rgba='red'> must be 4 finite numbers"),
+        (
+            '<cylinder radius="0.008" length="0.1"/>',
+            '<box size="0.01 0.02"/>',
+            "<box size='0.01 0.02'> must be 3 finite numbers",
+        ),
+    ],
+)
+def test_bad_urdf_number_names_the_attribute(folder, good, bad, expected):
+    assert good in URDF
+    (folder / "lamp.urdf").write_text(URDF.replace(good, bad).format(joint="fixed"))
+    with pytest.raises(ObjectLibraryError) as caught:
+        load(folder, '[[object]]\nname = "x"\nmesh = "lamp.urdf"\nmass_kg = 1\nfriction = 0.5')
+    assert expected in str(caught.value)
+    assert "lamp.urdf" in str(caught.value)
+
+
 def test_a_failed_catalogue_adds_nothing(folder):
     library = ObjectLibrary.builtin()
     before = library.names()

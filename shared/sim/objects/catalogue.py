@@ -478,25 +478,47 @@ def _vhacd_pieces(mesh: trimesh.Trimesh, path: Path) -> list[trimesh.Trimesh]:
 
 
 # ---- URDF ----------------------------------------------------------------------------------
-def _origin(element: ET.Element | None) -> np.ndarray:
+def _urdf_floats(
+    element: ET.Element, attribute: str, default: str, count: int, urdf: Path
+) -> list[float]:
+    """`count` numbers of `element`'s `attribute` (`default` when absent), else the error."""
+    text = element.get(attribute, default)
+    try:
+        values = [float(v) for v in text.split()]
+    except ValueError:
+        values = []
+    if len(values) != count or not all(np.isfinite(values)):
+        raise ObjectLibraryError(
+            f"<{element.tag} {attribute}={text!r}> must be {count} finite number"
+            + ("s" if count > 1 else ""),
+            path=urdf,
+        )
+    return values
+
+
+def _origin(element: ET.Element | None, urdf: Path) -> np.ndarray:
     T = np.eye(4)
     if element is None:
         return T
-    xyz = [float(v) for v in element.get("xyz", "0 0 0").split()]
-    rpy = [float(v) for v in element.get("rpy", "0 0 0").split()]
+    xyz = _urdf_floats(element, "xyz", "0 0 0", 3, urdf)
+    rpy = _urdf_floats(element, "rpy", "0 0 0", 3, urdf)
     T[:3, :3] = Rotation.from_euler("xyz", rpy).as_matrix()  # URDF: fixed-axis roll, pitch, yaw
     T[:3, 3] = xyz
     return T
 
 
-def _urdf_rgb(visual: ET.Element, materials: dict[str, RGB]) -> RGB | None:
+def _urdf_rgb(colour: ET.Element, urdf: Path) -> RGB:
+    r, g, b, _ = _urdf_floats(colour, "rgba", "0.5 0.5 0.5 1", 4, urdf)
+    return (round(255 * r), round(255 * g), round(255 * b))
+
+
+def _urdf_visual_rgb(visual: ET.Element, materials: dict[str, RGB], urdf: Path) -> RGB | None:
     material = visual.find("material")
     if material is None:
         return None
     colour = material.find("color")
     if colour is not None and colour.get("rgba"):
-        r, g, b = (float(v) for v in colour.get("rgba", "").split()[:3])
-        return (round(255 * r), round(255 * g), round(255 * b))
+        return _urdf_rgb(colour, urdf)
     return materials.get(material.get("name", ""))
 
 
@@ -508,13 +530,15 @@ def _urdf_geometry(
         geometry.find(tag) for tag in ("box", "cylinder", "sphere", "mesh")
     )
     if box is not None:
-        size = [float(v) for v in box.get("size", "").split()]
-        return [shapes.transformed(shapes.box(tuple(size)), T_link_geometry)]
+        size_x, size_y, size_z = _urdf_floats(box, "size", "", 3, urdf)
+        return [shapes.transformed(shapes.box((size_x, size_y, size_z)), T_link_geometry)]
     if cylinder is not None:
-        piece = shapes.cylinder(float(cylinder.get("radius", 0)), float(cylinder.get("length", 0)))
-        return [shapes.transformed(piece, T_link_geometry)]
+        (radius,) = _urdf_floats(cylinder, "radius", "0", 1, urdf)
+        (length,) = _urdf_floats(cylinder, "length", "0", 1, urdf)
+        return [shapes.transformed(shapes.cylinder(radius, length), T_link_geometry)]
     if sphere is not None:
-        ball = trimesh.creation.icosphere(subdivisions=2, radius=float(sphere.get("radius", 0)))
+        (radius,) = _urdf_floats(sphere, "radius", "0", 1, urdf)
+        ball = trimesh.creation.icosphere(subdivisions=2, radius=radius)
         return [shapes.transformed(shapes.hull(ball.vertices), T_link_geometry)]
     if mesh is not None:
         filename = mesh.get("filename", "")
@@ -526,7 +550,7 @@ def _urdf_geometry(
                 f"mesh {mesh.get('filename')!r} (OBJ or STL) not found", path=urdf
             )
         scale = np.eye(4)
-        scale[:3, :3] = np.diag([float(v) for v in mesh.get("scale", "1 1 1").split()])
+        scale[:3, :3] = np.diag(_urdf_floats(mesh, "scale", "1 1 1", 3, urdf))
         return _mesh_pieces(path, T_link_geometry @ scale, collision)
     raise ObjectLibraryError("a <geometry> must hold a box, cylinder, sphere or mesh", path=urdf)
 
@@ -548,8 +572,7 @@ def _urdf_parts(
     for material in robot.findall("material"):
         colour = material.find("color")
         if colour is not None:
-            r, g, b = (float(v) for v in colour.get("rgba", "0.5 0.5 0.5 1").split()[:3])
-            materials[material.get("name", "")] = (round(255 * r), round(255 * g), round(255 * b))
+            materials[material.get("name", "")] = _urdf_rgb(colour, urdf)
     parent_of: dict[str, tuple[str, np.ndarray]] = {}
     for joint in robot.findall("joint"):
         if joint.get("type") != "fixed":
@@ -563,7 +586,10 @@ def _urdf_parts(
             raise ObjectLibraryError(
                 f"joint {joint.get('name')!r} lacks parent or child", path=urdf
             )
-        parent_of[child.get("link", "")] = (parent.get("link", ""), _origin(joint.find("origin")))
+        parent_of[child.get("link", "")] = (
+            parent.get("link", ""),
+            _origin(joint.find("origin"), urdf),
+        )
 
     def T_root_link(name: str, depth: int = 0) -> np.ndarray:
         if depth > len(links):
@@ -585,10 +611,12 @@ def _urdf_parts(
                 raise ObjectLibraryError(
                     f"link {name!r} has a <{element.tag}> without <geometry>", path=urdf
                 )
-            T = T_object_urdf @ T_root_link(name) @ _origin(element.find("origin"))
+            T = T_object_urdf @ T_root_link(name) @ _origin(element.find("origin"), urdf)
             pieces.extend(_urdf_geometry(geometry, T, urdf, collision))
         visual = link.find("visual")
-        rgb = override_rgb or (_urdf_rgb(visual, materials) if visual is not None else None)
+        rgb = override_rgb or (
+            _urdf_visual_rgb(visual, materials, urdf) if visual is not None else None
+        )
         specs.append(PartSpec(name or "body", pieces, colour=rgb or PALETTE["grey"]))
     if not specs:
         raise ObjectLibraryError("no link has any geometry", path=urdf)
