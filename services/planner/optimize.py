@@ -290,8 +290,11 @@ class DenseNeighbours:
         return squared.clamp_min(0.0).mean(-1).to(weights.dtype)
 
 
-def _check_inputs(demo_field: Field, test_field: Field, demo: DemoGrasp, primitive: str) -> None:
-    check_primitive(primitive)
+def _check_inputs(
+    demo_field: Field, test_field: Field, demo: DemoGrasp, primitive: str
+) -> Primitive:
+    """The checked primitive, or BadRequestError naming what does not fit."""
+    checked = check_primitive(primitive)
     for name, value in (("demo_field", demo_field), ("test_field", test_field)):
         if not isinstance(value, Field):
             raise BadRequestError(f"{name} must be a Field, got {type(value).__name__}")
@@ -306,6 +309,7 @@ def _check_inputs(demo_field: Field, test_field: Field, demo: DemoGrasp, primiti
         raise BadRequestError(
             f"the demo grasp is a {demo.primitive!r} grasp but {primitive!r} was asked for"
         )
+    return checked
 
 
 class HandPoints:
@@ -480,14 +484,14 @@ class _Problem:
         demo_field: Field,
         demo: DemoGrasp,
         test_field: Field,
-        primitive: str,
+        primitive: Primitive,
         initial: SampledGrasps,
         config: PlannerConfig,
         table_z: float | None,
         scene_points: np.ndarray | None,
     ):
         self.config = config
-        self.primitive = check_primitive(primitive)
+        self.primitive = primitive
         self.hand = HandPoints(config, primitive)
         self.test = FieldReader(test_field, config.features)
         self.rank_one = demo_field.rank_one and test_field.rank_one
@@ -660,7 +664,7 @@ def optimize(
     comparisons). BadRequestError for mismatched fields, an unknown primitive or a demo
     grasp of another primitive.
     """
-    _check_inputs(demo_field, test_field, demo_grasp, primitive)
+    primitive = _check_inputs(demo_field, test_field, demo_grasp, primitive)
     if initial is None:
         initial = sample_grasps(
             test_field.points,

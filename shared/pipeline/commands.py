@@ -26,7 +26,6 @@ import numpy as np
 from lensdff.shared.client import Client
 from lensdff.shared.config import runtime_settings
 from lensdff.shared.errors import BadRequestError
-from lensdff.shared.grasping.sampler import check_primitive
 from lensdff.shared.messages import (
     PRIMITIVES,
     RETRIEVAL_RULES,
@@ -45,6 +44,7 @@ from lensdff.shared.messages import (
     ObserveReply,
     ObserveRequest,
     PerceiveReply,
+    Primitive,
     Scene,
 )
 from lensdff.shared.pipeline.record import (
@@ -100,7 +100,7 @@ def read_view(folder: Path) -> Observation:
         raise BadRequestError(f"{folder}: {error}") from None
 
 
-def read_grasp(spec: dict[str, Any], primitive: str) -> Grasp:
+def read_grasp(spec: dict[str, Any], primitive: Primitive) -> Grasp:
     from lensdff.shared.hand.grasp import pose_from_grasp_np
     from lensdff.shared.hand.primitives import open_joints
 
@@ -112,7 +112,7 @@ def read_grasp(spec: dict[str, Any], primitive: str) -> Grasp:
             T = np.asarray(spec["T_world_palm"], dtype=np.float64)
         pre = np.asarray(spec.get("joints_pre_rad", open_joints(primitive)), dtype=np.float64)
         return Grasp(
-            primitive=check_primitive(primitive),
+            primitive=primitive,
             T_world_palm=T,
             joints_pre_rad=pre,
             joints_target_rad=joints,
