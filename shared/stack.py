@@ -152,10 +152,10 @@ class LocalStack:
                 stderr=subprocess.STDOUT,
                 start_new_session=True,  # outlives `stack up`; Ctrl-C in a shell spares it
             )
+        self._popens[name] = popen  # first: down() stops it even if recording is cut
         process = StackProcess(
             name, popen.pid, psutil.Process(popen.pid).create_time(), str(log_path)
         )
-        self._popens[name] = popen
         self.processes[name] = process
         self.save()
         return process
@@ -219,6 +219,11 @@ class LocalStack:
         services = [name for name in self.processes if name != ROUTER]
         routers = [ROUTER] if ROUTER in self.processes else []
         stopped = []
+        for name, popen in self._popens.items():  # started here but cut off before recorded
+            recorded = self.processes.get(name)
+            if (recorded is None or recorded.pid != popen.pid) and popen.poll() is None:
+                popen.kill()
+                popen.wait()
         for group in (services, routers):  # services leave while the router is still up
             for name in group:
                 if self.processes[name].alive():

@@ -232,15 +232,22 @@ def pipeline_client(args: argparse.Namespace, *, keep_stack: bool = False) -> It
             yield client
         return
     stack, started_here = _stack_for(getattr(args, "run_dir", None) or default_run_dir())
+    # One `try` owns the stack from before its first process starts: a SIGTERM or Ctrl-C
+    # that lands anywhere after (even on the line that reports the stack up) stops it.
+    up = False
     try:
+        if started_here:
+            _start(stack)
+        up = True
         with stack.connect() as client:
             yield client
     finally:
-        if started_here and not keep_stack:
+        if started_here and (not up or not keep_stack):
             stack.down()
 
 
 def _stack_for(run_dir: Path) -> tuple[LocalStack, bool]:
+    """The running stack of `run_dir` (False), or a new one not yet started (True)."""
     existing = LocalStack.load(run_dir)
     if existing is not None and existing.processes:
         if all(p.alive() for p in existing.processes.values()):
@@ -255,15 +262,14 @@ def _stack_for(run_dir: Path) -> tuple[LocalStack, bool]:
     stack = LocalStack(run_dir=run_dir)
     if port_in_use(stack.port):
         stack = LocalStack(run_dir=run_dir, port=free_port())
+    return stack, True
+
+
+def _start(stack: LocalStack) -> None:
     print(f"starting the local stack (router on {stack.endpoint} + 4 services) ...", flush=True)
     started = time.monotonic()
-    try:
-        stack.up(timeout_s=300.0)
-    except BaseException:  # a failed start, Ctrl-C or SIGTERM: leave nothing running
-        stack.down()
-        raise
-    print(f"stack up in {time.monotonic() - started:.1f} s; logs in {run_dir}", flush=True)
-    return stack, True
+    stack.up(timeout_s=300.0)
+    print(f"stack up in {time.monotonic() - started:.1f} s; logs in {stack.run_dir}", flush=True)
 
 
 def layouts_arg(text: str) -> tuple[int, ...]:

@@ -323,21 +323,25 @@ def test_a_partly_dead_local_stack_is_stopped_before_a_new_one_starts(
 ) -> None:
     """`lensdff run` finding a stack with a dead member stops its survivors first, so no
     forgotten service answers beside the new stack's."""
-    from lensdff.shared.pipeline.main_job import _stack_for
+    from argparse import Namespace
+
+    from lensdff.shared.pipeline.main_job import pipeline_client
 
     monkeypatch.setenv("LENSDFF_HOME", str(tmp_path / "home"))
+    monkeypatch.delenv("LENSDFF_ZENOH_CONNECT", raising=False)
     old = make_stack(tmp_path / "run", services=("distill",))
     old.up(timeout_s=120)
     old.save()
     survivors = [p for name, p in old.processes.items() if name != "distill"]
     old.kill("distill")
-    new, started_here = _stack_for(tmp_path / "run")
+    args = Namespace(run_dir=tmp_path / "run", zenoh_connect=None)
     try:
-        assert started_here
-        assert survivors and not any(p.alive() for p in survivors)  # the old router too
-        assert all(p.alive() for p in new.processes.values())
-        with new.connect() as client:
+        with pipeline_client(args) as client:
+            assert survivors and not any(p.alive() for p in survivors)  # the old router too
+            new = LocalStack.load(tmp_path / "run")
+            assert new is not None and new.processes
+            assert all(p.alive() for p in new.processes.values())
             assert isinstance(client.request("distill", "health"), m.Health)
+        assert not any(p.alive() for p in new.processes.values())  # started here: stopped
     finally:
-        new.down()
         old.down()

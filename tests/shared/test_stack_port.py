@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+import sys
 from pathlib import Path
 
 import pytest
@@ -37,3 +38,28 @@ def test_a_port_a_stopped_router_left_in_time_wait_is_free() -> None:
         client.recv(1)
         client.close()
     assert not port_in_use(port)
+
+
+def test_a_process_started_but_not_yet_recorded_is_stopped_by_down(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A signal between a process's start and its entry in stack.json leaves nothing."""
+    from lensdff.shared import stack as stack_module
+
+    class Cut(BaseException):
+        pass
+
+    def cut(pid: int) -> None:
+        raise Cut  # where SIGTERM's SystemExit could land
+
+    sleeper = [sys.executable, "-c", "import time; time.sleep(120)"]
+    monkeypatch.setattr(stack_module, "_command", lambda name, endpoint: sleeper)
+    monkeypatch.setattr(stack_module.psutil, "Process", cut)
+    stack = LocalStack(run_dir=tmp_path)
+    with pytest.raises(Cut):
+        stack.start("router")
+    assert not stack.processes
+    (popen,) = stack._popens.values()
+    assert popen.poll() is None
+    stack.down()
+    assert popen.poll() is not None
