@@ -115,6 +115,21 @@ class BenchmarkResult:
             values.append(sum(o.held_over.get(bucket, 0) for o in chosen) / total if total else 0)
         return values
 
+    def targets(self) -> list[str]:
+        """The targets in the order the run met them."""
+        return list(dict.fromkeys(o.target for o in self.outcomes))
+
+    def fraction_by_target(self, method: str, bucket: str) -> dict[str, float]:
+        """Held > bucket seconds of each target's grasps over all layouts (a failed
+        request counts 0), for the targets `method` was run on."""
+        fractions = {}
+        for target in self.targets():
+            chosen = [o for o in self._of(method) if o.target == target]
+            if chosen:
+                held = sum(o.held_over.get(bucket, 0) for o in chosen)
+                fractions[target] = held / (len(chosen) * self.num_grasps)
+        return fractions
+
     def stage_medians(self, method: str) -> dict[str, float]:
         stages: dict[str, list[float]] = {}
         for outcome in self._of(method):

@@ -167,6 +167,38 @@ def success_chart(result: BenchmarkResult, path: Path) -> None:
     plt.close(fig)
 
 
+def target_chart(result: BenchmarkResult, path: Path) -> None:
+    """Held > 3 s of each target, every method's bar beside the others'."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods, targets = result.methods(), result.targets()
+    fig, ax = plt.subplots(figsize=(8.6, 1.2 + 0.32 * len(targets) * max(1, len(methods)) ** 0.5))
+    height = 0.8 / max(1, len(methods))
+    for index, method in enumerate(methods):
+        fractions = result.fraction_by_target(method, "3")
+        rows = [k for k, t in enumerate(targets) if t in fractions]
+        values = [100 * fractions[targets[k]] for k in rows]
+        ax.barh([k + index * height for k in rows], values, height, label=method)
+    ax.set_yticks([k + 0.4 - height / 2 for k in range(len(targets))])
+    ax.set_yticklabels(targets)
+    ax.invert_yaxis()  # the first target on top, as in the tables
+    ax.set_xlim(0, 100)
+    ax.set_xlabel("held > 3 s (% of the target's grasps)")
+    layouts = len(result.layouts)
+    ax.set_title(
+        f"each target over {layouts} layout{'s' if layouts != 1 else ''}, "
+        f"{result.num_grasps * layouts} grasps per target and method"
+    )
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def grasp_pictures(
     result: BenchmarkResult, out_dir: Path, method: str = "lensdff", layout: int = 0
 ) -> list[Path]:
@@ -284,12 +316,12 @@ def write_report(
     field_pictures: list[Path] | None = None,
     command: str | None = None,
 ) -> Path:
-    """Write `results.md`, `index.html`, `success.png` and `benchmark.json` to `out_dir`;
-    returns the path of `results.md`. `pictures` (best grasps) and `field_pictures`
-    (feature fields) are PNGs in `out_dir` named by `picture_name`."""
+    """Write `results.md`, `index.html`, `success.png`, `targets.png` and `benchmark.json`
+    to `out_dir`; returns the path of `results.md`. `pictures` (best grasps) and
+    `field_pictures` (feature fields) are PNGs in `out_dir` named by `picture_name`."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    chart = out_dir / "success.png"
-    success_chart(result, chart)
+    success_chart(result, out_dir / "success.png")
+    target_chart(result, out_dir / "targets.png")
     result.write_json(out_dir / "benchmark.json")
     machine = machine_description()
     run_line = (
@@ -325,6 +357,8 @@ def write_report(
         stage_table(result),
         "",
         "## Targets",
+        "",
+        "![each target](targets.png)",
         "",
         target_table(result),
     ]
@@ -420,6 +454,7 @@ def _write_html(
             parts += [f'<img src="{e(p.name)}" alt="{e(p.stem)}">' for p in images]
     parts += [
         "<h2>Targets</h2>",
+        '<img src="targets.png" alt="success of each target by method">',
         _markdown_table_html(target_table(result)),
         "</body></html>",
     ]

@@ -262,7 +262,7 @@ def test_lensdff_run_writes_the_report_and_stops_its_stack(home: Path, tmp_path:
     assert "no demo for cylindrical, hook, pinch, tripod: those targets will fail" in run.stdout
 
     # The report folder, with the pictures of the one target lensdff planned.
-    for name in ("index.html", "results.md", "success.png", "benchmark.json"):
+    for name in ("index.html", "results.md", "success.png", "targets.png", "benchmark.json"):
         assert (out / name).stat().st_size > 0, name
     pictures = sorted(p.name for p in out.glob("*-*-*.png"))
     assert pictures == sorted(picture_name(kind, *ONLY_TARGET) for kind in ("fields", "grasp"))

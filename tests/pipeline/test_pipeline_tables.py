@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -69,6 +70,25 @@ def test_held_clear_counts_only_grasps_whose_pre_grasp_hand_was_clear(tmp_path: 
     assert summary["pregrasp_penetration"] == pytest.approx(0.5)
 
 
+def test_each_targets_fraction_is_over_its_layouts_with_failed_requests_as_misses() -> None:
+    plum = replace(_outcome("lensdff", 1, [3.0, 3.0]), target="plum")
+    result = BenchmarkResult(
+        outcomes=[
+            _outcome("lensdff", 0, [3.0, 0.0]),
+            replace(_outcome("lensdff", 0, [0.0, 0.0]), target="plum"),
+            _outcome("lensdff", 1, [], error="not_found: no view"),
+            plum,
+            _outcome("sampler", 1, [3.0, 3.0]),
+        ],
+        layouts=[0, 1],
+        num_grasps=2,
+        wall_s=1.0,
+    )
+    assert result.targets() == ["soup can", "plum"]
+    assert result.fraction_by_target("lensdff", "3") == {"soup can": 0.25, "plum": 0.5}
+    assert result.fraction_by_target("sampler", "3") == {"soup can": 1.0}  # plum not run
+
+
 def test_the_report_has_the_table_the_chart_and_the_json(tmp_path: Path) -> None:
     result = BenchmarkResult(
         outcomes=[_outcome("lensdff", 0, [3.0, 0.0]), _outcome("lensdff", 1, [3.0, 3.0])],
@@ -90,6 +110,8 @@ def test_the_report_has_the_table_the_chart_and_the_json(tmp_path: Path) -> None
     assert page.startswith("<!DOCTYPE html>") and "<td>75.0 % ± 35.4</td>" in page
     assert 'src="success.png"' in page and "lensdff benchmark --layouts 2" in page
     assert (tmp_path / "success.png").stat().st_size > 1000
+    assert 'src="targets.png"' in page and "![each target](targets.png)" in text
+    assert (tmp_path / "targets.png").stat().st_size > 1000
     data = json.loads((tmp_path / "benchmark.json").read_text())
     assert data["summary"]["lensdff"]["by_layout_held_over_3s"] == [0.5, 1.0]
 
