@@ -16,7 +16,7 @@ import argparse
 import json
 import statistics
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -290,7 +290,10 @@ def run_benchmark(
     num_grasps: int = 10,
     timeout_s: float = 300.0,
     progress: Callable[[TargetOutcome], None] | None = None,
+    targets: Collection[str] | None = None,
 ) -> BenchmarkResult:
+    """Every method on every target of `scenes` in each layout; with `targets`, only the
+    targets so named (their scenes still hold all three objects)."""
     started = time.perf_counter()
     outcomes = []
     built: dict[int, Scene] = {}
@@ -300,6 +303,8 @@ def run_benchmark(
             scene = scene_of(client, seed, test_scene.objects)
             built[seed] = scene
             for target in test_scene.targets:
+                if targets is not None and target.object_name not in targets:
+                    continue
                 views = client.request(
                     "evaluator",
                     "observe",

@@ -18,7 +18,7 @@ import os
 import shlex
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -183,9 +183,12 @@ def benchmark(
     methods: Sequence[str],
     layouts: Sequence[int],
     num_grasps: int,
+    targets: Collection[str] | None = None,
 ) -> BenchmarkResult:
-    total = len(layouts) * sum(len(s.targets) for s in TEST_SCENES) * len(methods)
-    bar, update = _progress_bar(total)
+    chosen = [
+        t for s in TEST_SCENES for t in s.targets if targets is None or t.object_name in targets
+    ]
+    bar, update = _progress_bar(len(layouts) * len(chosen) * len(methods))
     try:
         return run_benchmark(
             client,
@@ -193,6 +196,7 @@ def benchmark(
             layouts=layouts,
             num_grasps=num_grasps,
             progress=update,  # type: ignore[arg-type]
+            targets=targets,
         )
     finally:
         bar.close()
@@ -295,6 +299,11 @@ def add_arguments(parser: argparse.ArgumentParser, *, main_job: bool) -> None:
         default=None,
         help="scene layouts: a count N (layouts 0..N-1), a list 3,4 or a range 3-7",
     )
+    parser.add_argument(
+        "--targets",
+        default=None,
+        help="comma-separated test targets to run (default all 12), e.g. 'dustpan,headphones'",
+    )
     parser.add_argument("--json", type=Path, default=None, help="also write the table here")
     parser.add_argument(
         "--no-pictures", action="store_true", help="skip the grasp and feature-field pictures"
@@ -319,6 +328,7 @@ def run(args: argparse.Namespace, *, main_job: bool) -> int:
     unknown = set(methods) - set(ALL_METHODS)
     if unknown:
         raise ValueError(f"unknown methods {sorted(unknown)}; choose from {', '.join(ALL_METHODS)}")
+    targets = _targets_arg(getattr(args, "targets", None))
     layouts = args.layouts or (FULL_LAYOUTS if args.full else (0,))
     draw = "lensdff" in methods and not getattr(args, "no_pictures", False)
     fields: list[Path] = []
@@ -327,7 +337,7 @@ def run(args: argparse.Namespace, *, main_job: bool) -> int:
             print(note, flush=True)
         if args.full:
             print(ensure_validation(client), flush=True)
-        result = benchmark(client, methods, layouts, args.grasps)
+        result = benchmark(client, methods, layouts, args.grasps, targets)
         if draw:  # the fields are asked of the services, so while the stack is up
             fields = field_pictures(client, result, args.out)
     pictures = grasp_pictures(result, args.out) if draw else []
@@ -338,6 +348,22 @@ def run(args: argparse.Namespace, *, main_job: bool) -> int:
     print(f"report: {report}")
     print(summary_line(result))
     return 0
+
+
+def _targets_arg(text: str | None) -> frozenset[str] | None:
+    """`--targets`: names of test targets as docs/benchmark.md lists them (None: all)."""
+    if text is None:
+        return None
+    names = frozenset(name.strip() for name in text.split(",") if name.strip())
+    known = [t.object_name for s in TEST_SCENES for t in s.targets]
+    unknown = sorted(names - set(known))
+    if unknown or not names:
+        raise ValueError(
+            f"unknown test targets {unknown}; choose from {', '.join(known)}"
+            if unknown
+            else f"--targets names none; choose from {', '.join(known)}"
+        )
+    return names
 
 
 def _command_line() -> str:
