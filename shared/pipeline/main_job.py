@@ -185,10 +185,9 @@ def benchmark(
     num_grasps: int,
     targets: Collection[str] | None = None,
 ) -> BenchmarkResult:
-    chosen = [
-        t for s in TEST_SCENES for t in s.targets if targets is None or t.object_name in targets
-    ]
-    bar, update = _progress_bar(len(layouts) * len(chosen) * len(methods))
+    # `targets` are names of test targets (`_targets_arg`), each in one scene.
+    per_layout = len(targets) if targets is not None else sum(len(s.targets) for s in TEST_SCENES)
+    bar, update = _progress_bar(len(layouts) * per_layout * len(methods))
     try:
         return run_benchmark(
             client,
@@ -356,13 +355,10 @@ def _targets_arg(text: str | None) -> frozenset[str] | None:
         return None
     names = frozenset(name.strip() for name in text.split(",") if name.strip())
     known = [t.object_name for s in TEST_SCENES for t in s.targets]
-    unknown = sorted(names - set(known))
-    if unknown or not names:
-        raise ValueError(
-            f"unknown test targets {unknown}; choose from {', '.join(known)}"
-            if unknown
-            else f"--targets names none; choose from {', '.join(known)}"
-        )
+    if unknown := sorted(names - set(known)):
+        raise ValueError(f"unknown test targets {unknown}; choose from {', '.join(known)}")
+    if not names:
+        raise ValueError(f"--targets names none; choose from {', '.join(known)}")
     return names
 
 
