@@ -115,6 +115,11 @@ class BenchmarkResult:
             values.append(sum(o.held_over.get(bucket, 0) for o in chosen) / total if total else 0)
         return values
 
+    @property
+    def picture_layout(self) -> int:
+        """The layout the report's per-target pictures show: the run's first."""
+        return self.layouts[0]
+
     def targets(self) -> list[str]:
         """The targets in the order the run met them."""
         return list(dict.fromkeys(o.target for o in self.outcomes))

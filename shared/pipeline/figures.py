@@ -248,14 +248,16 @@ def field_pictures(
     result: BenchmarkResult,
     out_dir: Path,
     method: str = "lensdff",
-    layout: int = 0,
+    layout: int | None = None,
 ) -> list[Path]:
-    """A feature-field picture of each target `method` planned in `layout`.
+    """A feature-field picture of each target `method` planned in `layout` (None: the
+    run's first layout).
 
     A target whose calls fail now (a service gone, a demo deleted) is left out with a
     warning: the pictures illustrate the run, they do not decide it."""
     from tqdm import tqdm
 
+    layout = result.picture_layout if layout is None else layout
     chosen = [
         o
         for o in result.outcomes

@@ -200,13 +200,15 @@ def target_chart(result: BenchmarkResult, path: Path) -> None:
 
 
 def grasp_pictures(
-    result: BenchmarkResult, out_dir: Path, method: str = "lensdff", layout: int = 0
+    result: BenchmarkResult, out_dir: Path, method: str = "lensdff", layout: int | None = None
 ) -> list[Path]:
-    """A picture of each target's best grasp of `method` (fingers closed, PyBullet)."""
+    """A picture of each target's best grasp of `method` (fingers closed, PyBullet) in
+    `layout` (None: the run's first layout)."""
     from lensdff.evaluator.render import render_grasp_png
     from lensdff.shared.messages import Grasp
     from tqdm import tqdm
 
+    layout = result.picture_layout if layout is None else layout
     chosen = [
         o
         for o in result.outcomes

@@ -172,6 +172,28 @@ def test_grasp_pictures_are_written_for_the_best_grasps(tmp_path: Path) -> None:
     assert 'src="grasp-3-soup_can.png"' in (tmp_path / "index.html").read_text()
 
 
+def test_grasp_pictures_show_the_first_layout_of_a_run_without_layout_0(tmp_path: Path) -> None:
+    # `--layouts 300-302` has no layout 0: the pictures are of layout 300, not absent.
+    from lensdff.evaluator.render import example_wrap
+    from lensdff.shared.pipeline.report import grasp_pictures
+    from lensdff.shared.sim.scene import make_scene
+
+    scenes = {seed: make_scene(seed, ["soup can"], n_objects=1) for seed in (5, 6)}
+    outcomes = []
+    for layout, seed in zip((300, 301), scenes, strict=True):
+        outcome = _outcome("lensdff", layout, [3.0])
+        outcome.scene_seed = seed
+        grasp = example_wrap(scenes[seed], "soup can").model_dump(mode="python")
+        outcome.best_grasp = {
+            k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in grasp.items()
+        }
+        outcomes.append(outcome)
+    result = BenchmarkResult(outcomes, [300, 301], 1, 1.0, scenes=scenes)
+    assert result.picture_layout == 300
+    (picture,) = grasp_pictures(result, tmp_path)
+    assert picture.name == "grasp-5-soup_can.png"
+
+
 def test_findings_say_plainly_what_is_not_met() -> None:
     from lensdff.shared.pipeline.report import findings
 
