@@ -49,7 +49,9 @@ DEFAULT_THRESHOLDS = {"embedded": 0.15, "clip": 0.15}
 # benchmarks/perception.py (seeds 1-30, the whole `segment`): named 96.6 %, paraphrase
 # 85.9 % (as without the check), absent accepted 18.0 % (40.0 % without). Since pieces
 # split at a thin junction are joined (`SegmentConfig.join_gap_m`), the same benchmark
-# gives named 98.3 %, paraphrase 89.1 %, absent 17.9 % (docs/benchmark.md). CLIP's is off by
+# gives named 98.3 %, paraphrase 89.1 %, absent 17.9 % (docs/benchmark.md); with the merge
+# and winner rules that use it (`SegmentConfig.merge_same_category`,
+# `select_agreement_ratio`), 98.3 %, 89.1 %, 18.4 %. CLIP's is off by
 # default: CLIP is open-vocabulary, and a check against the library's names would refuse
 # objects the library does not know.
 CATEGORY_CHECK_DEFAULTS = {"embedded": True, "clip": False}

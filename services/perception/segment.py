@@ -82,6 +82,14 @@ class SegmentConfig:
     # within `merge_gap_px` of the winner's in the image.
     merge_score_ratio: float = 0.6
     merge_gap_px: int = 3
+    # With a category check: a piece joins by its score only if the category it looks
+    # most like is the one the prompt names (False: if it agrees `min_agreement` with it).
+    merge_same_category: bool = True
+    # With a category check: the winner is the best-scoring candidate among those above
+    # the threshold whose category agreement is at least this fraction of the best
+    # agreement (0: the best score alone). "The handle of the dustpan" scored a drill
+    # beside it best in some test views (docs/benchmark.md, "Neighbours merged in").
+    select_agreement_ratio: float = 0.25
     # A touching candidate this close to a member in 3D (nearest points) joins whatever it
     # scores: clustering splits a thin junction (a screwdriver's shaft from its handle, 9-13
     # mm apart on the voxel grid), while distinct objects stand at least 15 mm apart
@@ -138,6 +146,10 @@ class CategoryCheck:
             @ _softmax(looks / self.vision_temperature)
         )
         return agreement, self.names[int(np.argmax(looks))]
+
+    def named_by(self, prompt: np.ndarray) -> str:
+        """The category `prompt (D,)` names most likely (its nearest caption)."""
+        return self.names[int(np.argmax(self.captions @ prompt))]
 
 
 # ---- data -------------------------------------------------------------------------------
@@ -652,6 +664,29 @@ def _merge_parts(
     return members
 
 
+def _winner(
+    scores: list[float],
+    agreements: list[float],
+    threshold: float,
+    config: SegmentConfig,
+    category_check: CategoryCheck | None,
+) -> int:
+    """The candidate that wins the prompt: the best score, or, with the category check
+    and `select_agreement_ratio`, the best score among the candidates above `threshold`
+    whose category agreement is at least that fraction of the best such agreement (an
+    object that merely scores a little better but looks like another category loses).
+    """
+    best = int(np.argmax(scores))
+    if category_check is None or config.select_agreement_ratio <= 0:
+        return best
+    above = [i for i, score in enumerate(scores) if score >= threshold]
+    most = max((agreements[i] for i in above), default=0.0)
+    if most < category_check.min_agreement:
+        return best  # refused by the check below, as by the score alone
+    floor = config.select_agreement_ratio * most
+    return max((i for i in above if agreements[i] >= floor), key=scores.__getitem__)
+
+
 def _union(candidates: list[Candidate], members: list[int]) -> Candidate:
     mask = np.zeros_like(candidates[members[0]].mask)
     for i in members:
@@ -689,7 +724,9 @@ def segment(
     and colour of the voxel's first pixel, normals estimated on the downsampled points.
 
     With `category_check`, the winner must also look like the category the prompt names
-    (see `CategoryCheck`), and so must each neighbour merged into it.
+    (see `CategoryCheck`), among the candidates that agree best with it
+    (`SegmentConfig.select_agreement_ratio`), and so must each neighbour merged into it by
+    its score (`merge_same_category`).
 
     Raises `BadRequestError` for malformed arrays, `NotFoundError` when the view has no
     candidate, none reaches the threshold, or the winner fails the category check
@@ -730,7 +767,9 @@ def segment(
             features = dense.sample(candidate.uv[::step])  # (<= score_max_pixels, D)
             pooled.append(normalize(features.mean(axis=0)))
             scores.append(float(pooled[-1] @ prompt))
-    best = int(np.argmax(scores))
+    # (agreement, looks like) of each candidate, with the category check
+    judged = [category_check.judge(prompt, p) for p in pooled] if category_check else []
+    best = _winner(scores, [a for a, _ in judged], threshold, config, category_check)
     if scores[best] < threshold:
         raise NotFoundError(
             f"no object in the view matches the prompt: best score {scores[best]:.3f} is "
@@ -739,7 +778,6 @@ def segment(
         )
     eligible = None  # which candidates may be merged into the winner; None: any
     if category_check is not None:
-        judged = [category_check.judge(prompt, p) for p in pooled]  # (agreement, looks like)
         agreement, looks_like = judged[best]
         if agreement < category_check.min_agreement:
             raise NotFoundError(
@@ -755,9 +793,16 @@ def segment(
                     "category_agreement": agreement,
                 },
             )
-        # A neighbour joins only if it too looks like what the prompt names: a soup can
-        # standing against a sugar box scores well enough to merge the box.
-        eligible = [a >= category_check.min_agreement for a, _ in judged].__getitem__
+        # A neighbour joins by its score only if it too looks like what the prompt names:
+        # a soup can standing against a sugar box scores well enough to merge the box.
+        # With `merge_same_category`, it must look most like that very category, not
+        # merely agree a little (a drill beside the headphones agrees 0.17 with "the
+        # headphones"; docs/benchmark.md, "Neighbours merged in").
+        named = category_check.named_by(prompt)
+        eligible = [
+            a >= category_check.min_agreement and (looks == named or not config.merge_same_category)
+            for a, looks in judged
+        ].__getitem__
 
     with _timed(timings_s, "merge"):
         members = _merge_parts(candidates, scores, best, threshold, config, eligible)

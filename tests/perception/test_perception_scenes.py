@@ -171,3 +171,59 @@ def test_a_screwdriver_split_at_its_shaft_is_joined_back(backend, category_check
     assert _iou(shaft.mask, truth) < 0.5
     whole = segment(*arrays, feature, backend, threshold=threshold, category_check=category_check)
     assert _iou(whole.mask, truth) >= 0.9
+
+
+def _other_objects_share(scene, view, mask: np.ndarray, target: str) -> float:  # type: ignore[no-untyped-def]
+    """The largest fraction of `mask` that another object of `scene` covers."""
+    with direct_client() as client_id:
+        build_world(scene, client_id)
+        labels = render_ground_truth_mask(client_id, view.T_world_camera)
+    others = [labels.mask(o.name) for o in scene.objects if o.name != target]
+    return max(float((mask & other).sum() / mask.sum()) for other in others)
+
+
+def test_a_touching_neighbour_of_another_category_stays_out(backend, category_check) -> None:  # type: ignore[no-untyped-def]
+    # Held-out seed 20: the potted meat can touches the spatula in the image and scores
+    # more than 0.6 of it for "the spatula"; it agrees a little with the prompt (above the
+    # check's 0.03) but looks most like a potted meat can, so it is not merged in.
+    scene, view, truth = _view(20, "spatula")
+    arrays = (view.rgb, view.depth_m, view.K, view.T_world_camera)
+    feature = backend.encode_text(["the spatula"])[0]
+    threshold = DEFAULT_THRESHOLDS["embedded"]
+    lenient = replace(DEFAULT_CONFIG, merge_same_category=False)
+    merged = segment(
+        *arrays,
+        feature,
+        backend,
+        config=lenient,
+        threshold=threshold,
+        category_check=category_check,
+    )
+    assert _other_objects_share(scene, view, merged.mask, "spatula") > 0.3
+    found = segment(*arrays, feature, backend, threshold=threshold, category_check=category_check)
+    assert _other_objects_share(scene, view, found.mask, "spatula") < 0.02
+    assert _iou(found.mask, truth) >= 0.9
+
+
+def test_the_winner_must_look_like_the_named_category_not_only_score_best(
+    backend, category_check
+) -> None:  # type: ignore[no-untyped-def]
+    # Held-out seed 76: for "the handle of the spatula" another object scores best, but
+    # the spatula agrees with the prompt's category far more; by the score alone the
+    # wrong object wins.
+    _, view, truth = _view(76, "spatula")
+    arrays = (view.rgb, view.depth_m, view.K, view.T_world_camera)
+    feature = backend.encode_text(["the handle of the spatula"])[0]
+    threshold = DEFAULT_THRESHOLDS["embedded"]
+    by_score = replace(DEFAULT_CONFIG, select_agreement_ratio=0.0)
+    wrong = segment(
+        *arrays,
+        feature,
+        backend,
+        config=by_score,
+        threshold=threshold,
+        category_check=category_check,
+    )
+    assert _iou(wrong.mask, truth) < 0.1
+    found = segment(*arrays, feature, backend, threshold=threshold, category_check=category_check)
+    assert _iou(found.mask, truth) >= 0.9

@@ -645,3 +645,25 @@ def test_a_piece_joined_by_nearness_does_not_extend_the_score_rule() -> None:
         1,
         2,
     ]
+
+
+def test_the_winner_is_the_best_score_among_those_that_look_like_the_prompt() -> None:
+    from lensdff.perception.segment import CategoryCheck, _winner
+
+    check = CategoryCheck(
+        names=("dustpan", "drill"),
+        captions=np.eye(2, 4, dtype=np.float32),
+        text_temperature=0.1,
+        vision_temperature=0.04,
+        min_agreement=0.03,
+    )
+    scores = [0.30, 0.28, 0.10]  # a drill scores best for "the handle of the dustpan"
+    agreements = [0.05, 0.80, 0.90]  # the last is below the threshold: not a contender
+    assert _winner(scores, agreements, 0.15, DEFAULT_CONFIG, check) == 1
+    assert _winner(scores, agreements, 0.15, DEFAULT_CONFIG, None) == 0
+    by_score = replace(DEFAULT_CONFIG, select_agreement_ratio=0.0)
+    assert _winner(scores, agreements, 0.15, by_score, check) == 0
+    # Close agreements (two mugs of different colours): the score decides.
+    assert _winner(scores, [0.70, 0.80, 0.0], 0.15, DEFAULT_CONFIG, check) == 0
+    # Nothing agrees enough: the best score, for the check to refuse.
+    assert _winner(scores, [0.01, 0.02, 0.9], 0.15, DEFAULT_CONFIG, check) == 0
