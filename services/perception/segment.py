@@ -687,6 +687,11 @@ def _winner(
     return max((i for i in above if agreements[i] >= floor), key=scores.__getitem__)
 
 
+def _nothing(_: int) -> bool:
+    """No candidate may join by its score."""
+    return False
+
+
 def _union(candidates: list[Candidate], members: list[int]) -> Candidate:
     mask = np.zeros_like(candidates[members[0]].mask)
     for i in members:
@@ -713,6 +718,7 @@ def segment(
     segmenter: str | Segmenter = DEFAULT_SEGMENTER,
     voxel_size_m: float | None = None,
     category_check: CategoryCheck | None = None,
+    part_prompt: bool = False,
 ) -> Segmentation:
     """The object of one RGB-D view that `prompt_feature (D,)` describes best.
 
@@ -727,6 +733,12 @@ def segment(
     (see `CategoryCheck`), among the candidates that agree best with it
     (`SegmentConfig.select_agreement_ratio`), and so must each neighbour merged into it by
     its score (`merge_same_category`).
+
+    With `part_prompt` (the prompt names a part of an object: "the handle of the drill"),
+    no piece joins the winner by its score: the winner is the piece that matches the part
+    best, and the object's other pieces stay out of the cloud (the planner keeps clear of
+    them, as of any other point of the view). Pieces near in 3D (a thin junction) still
+    join (docs/benchmark.md, "A part prompt's cloud").
 
     Raises `BadRequestError` for malformed arrays, `NotFoundError` when the view has no
     candidate, none reaches the threshold, or the winner fails the category check
@@ -776,7 +788,8 @@ def segment(
             f"below the threshold {threshold:.3f}; try another view",
             details={"best_score": scores[best], "scores": scores, "threshold": threshold},
         )
-    eligible = None  # which candidates may be merged into the winner; None: any
+    # which candidates may be merged into the winner; None: any
+    eligible: Callable[[int], bool] | None = None
     if category_check is not None:
         agreement, looks_like = judged[best]
         if agreement < category_check.min_agreement:
@@ -804,6 +817,8 @@ def segment(
             for a, looks in judged
         ].__getitem__
 
+    if part_prompt:
+        eligible = _nothing
     with _timed(timings_s, "merge"):
         members = _merge_parts(candidates, scores, best, threshold, config, eligible)
     if len(members) == 1:

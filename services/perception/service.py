@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import re
 import sys
 import threading
 import time
@@ -50,6 +51,25 @@ def check_prompt(prompt: str) -> str:
     return text
 
 
+def library_part_names() -> frozenset[str]:
+    """The named parts of the library's objects that have more than one ("handle",
+    "ear cups"; user catalogues in `LENSDFF_OBJECT_CATALOGUES` included)."""
+    library = default_library()
+    names: set[str] = set()
+    for name in library.names():
+        parts = library.build(name).part_names
+        if len(parts) > 1:
+            names.update(part.lower() for part in parts)
+    return frozenset(names)
+
+
+def names_a_part(prompt: str, part_names: frozenset[str]) -> bool:
+    """Whether `prompt` names a part of an object ("the handle of the drill"): one of
+    `part_names` followed by "of". "A bottle of mustard" names an object."""
+    text = " ".join(prompt.lower().split())
+    return any(re.search(rf"\b{re.escape(part)} of\b", text) for part in part_names)
+
+
 def library_category_check(backend: VisionLanguageBackend) -> CategoryCheck:
     """The category check against every name of the object library (user catalogues in
     `LENSDFF_OBJECT_CATALOGUES` included), with the measured defaults."""
@@ -74,6 +94,7 @@ class PerceptionService(Service):
             self.config.backend, self.config.weights, self.config.device
         )
         self.segmenter = make_segmenter(self.config.segmenter)
+        self.part_names = library_part_names()
         self.category_check = (
             library_category_check(self.backend) if self.config.checks_category else None
         )
@@ -129,6 +150,7 @@ class PerceptionService(Service):
                 segmenter=self.segmenter,
                 voxel_size_m=request.voxel_m,
                 category_check=self.category_check,
+                part_prompt=names_a_part(prompt, self.part_names),
             )
         order = np.argsort(found.scores)[::-1]
         timings = {"text": text_s, **found.timings_s, "total": time.perf_counter() - started}

@@ -11,6 +11,8 @@ from lensdff.perception.embedded import load_embedded_backend
 from lensdff.perception.segment import DEFAULT_CONFIG, segment
 from lensdff.perception.service import library_category_check
 from lensdff.shared.errors import NotFoundError
+from lensdff.shared.pipeline.bench import layout_seed
+from lensdff.shared.pipeline.plan import TEST_SCENES
 from lensdff.shared.sim.camera import render_ground_truth_mask, render_observation, test_views
 from lensdff.shared.sim.scene import build_world, direct_client, make_scene
 
@@ -227,3 +229,27 @@ def test_the_winner_must_look_like_the_named_category_not_only_score_best(
     assert _iou(wrong.mask, truth) < 0.1
     found = segment(*arrays, feature, backend, threshold=threshold, category_check=category_check)
     assert _iou(found.mask, truth) >= 0.9
+
+
+def test_a_part_prompts_cloud_is_the_part_not_the_whole_object(backend, category_check) -> None:  # type: ignore[no-untyped-def]
+    # Test layout 312 of the drill's scene: clustering splits the drill at depth jumps.
+    # For "the handle of the drill" the handle's piece wins; the body's pieces score well
+    # enough to join it by their score, unless the prompt is taken as naming a part.
+    scene_plan = next(s for s in TEST_SCENES if "drill" in s.objects)
+    _, view, truth = _view(layout_seed(scene_plan, 312), "drill", scene_plan.objects)
+    arrays = (view.rgb, view.depth_m, view.K, view.T_world_camera)
+    feature = backend.encode_text(["the handle of the drill"])[0]
+    threshold = DEFAULT_THRESHOLDS["embedded"]
+    whole = segment(*arrays, feature, backend, threshold=threshold, category_check=category_check)
+    assert _iou(whole.mask, truth) >= 0.9
+    part = segment(
+        *arrays,
+        feature,
+        backend,
+        threshold=threshold,
+        category_check=category_check,
+        part_prompt=True,
+    )
+    assert (part.mask & truth).sum() >= 0.95 * part.mask.sum()  # all of it on the drill
+    assert part.mask.sum() < 0.5 * truth.sum()
+    assert not (part.mask & ~whole.mask).any()  # one of the pieces the whole is made of

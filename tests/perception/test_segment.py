@@ -667,3 +667,20 @@ def test_the_winner_is_the_best_score_among_those_that_look_like_the_prompt() ->
     assert _winner(scores, [0.70, 0.80, 0.0], 0.15, DEFAULT_CONFIG, check) == 0
     # Nothing agrees enough: the best score, for the check to refuse.
     assert _winner(scores, [0.01, 0.02, 0.9], 0.15, DEFAULT_CONFIG, check) == 0
+
+
+def test_a_prompt_names_a_part_by_a_library_part_name_and_of() -> None:
+    from lensdff.perception.service import library_part_names, names_a_part
+
+    parts = library_part_names()
+    assert {"handle", "headband", "ear cups", "body"} <= parts
+    assert names_a_part("the handle of the drill", parts)
+    assert names_a_part("The  Ear Cups of the headphones", parts)
+    # Objects named with "of", and parts of nothing.
+    for prompt in (
+        "a bottle of mustard",
+        "a box of biscuits",
+        "the headphones",
+        "the handlebar of a bike",
+    ):
+        assert not names_a_part(prompt, parts), prompt
