@@ -788,8 +788,8 @@ def segment(
             f"below the threshold {threshold:.3f}; try another view",
             details={"best_score": scores[best], "scores": scores, "threshold": threshold},
         )
-    # which candidates may be merged into the winner; None: any
-    eligible: Callable[[int], bool] | None = None
+    # which candidates may be merged into the winner by their score; None: any
+    eligible: Callable[[int], bool] | None = _nothing if part_prompt else None
     if category_check is not None:
         agreement, looks_like = judged[best]
         if agreement < category_check.min_agreement:
@@ -811,14 +811,14 @@ def segment(
         # With `merge_same_category`, it must look most like that very category, not
         # merely agree a little (a drill beside the headphones agrees 0.17 with "the
         # headphones"; docs/benchmark.md, "Neighbours merged in").
-        named = category_check.named_by(prompt)
-        eligible = [
-            a >= category_check.min_agreement and (looks == named or not config.merge_same_category)
-            for a, looks in judged
-        ].__getitem__
+        if not part_prompt:
+            named = category_check.named_by(prompt)
+            eligible = [
+                a >= category_check.min_agreement
+                and (looks == named or not config.merge_same_category)
+                for a, looks in judged
+            ].__getitem__
 
-    if part_prompt:
-        eligible = _nothing
     with _timed(timings_s, "merge"):
         members = _merge_parts(candidates, scores, best, threshold, config, eligible)
     if len(members) == 1:

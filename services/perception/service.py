@@ -18,6 +18,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from functools import cache
 
 import numpy as np
 from lensdff.perception.backend import VisionLanguageBackend, load_backend, normalize
@@ -63,11 +64,20 @@ def library_part_names() -> frozenset[str]:
     return frozenset(names)
 
 
+@cache
+def _part_of_pattern(part_names: frozenset[str]) -> re.Pattern[str]:
+    """One pattern for "<any of part_names> of", built once per set of names."""
+    alternatives = "|".join(re.escape(part) for part in sorted(part_names, key=len, reverse=True))
+    return re.compile(rf"\b(?:{alternatives}) of\b")
+
+
 def names_a_part(prompt: str, part_names: frozenset[str]) -> bool:
     """Whether `prompt` names a part of an object ("the handle of the drill"): one of
     `part_names` followed by "of". "A bottle of mustard" names an object."""
+    if not part_names:
+        return False
     text = " ".join(prompt.lower().split())
-    return any(re.search(rf"\b{re.escape(part)} of\b", text) for part in part_names)
+    return _part_of_pattern(part_names).search(text) is not None
 
 
 def library_category_check(backend: VisionLanguageBackend) -> CategoryCheck:
