@@ -150,13 +150,13 @@ assert not DEMO_OBJECTS & TEST_OBJECTS, "demo and test objects must be disjoint"
 
 # The quick main job's demo set, one per primitive: the demo of each primitive that held
 # most often on the *other demo objects* in the `lensdff tune demos` run it was chosen from
-# (docs/benchmark.md, "Demo retrieval", "Edge-on lumbrical", "The hook demo again"; no test
+# (docs/benchmark.md, "Demo retrieval", "Edge-on lumbrical", "The demo tallies again"; no test
 # object took part; which demo leads can move between recordings and planners). If one
 # cannot be recorded, the next spec of its primitive in DEMO_SCENES' order is.
 QUICK_DEMOS: tuple[DemoSpec, ...] = (
     DemoSpec("water bottle", "cylindrical", "a water bottle"),
     DemoSpec("mug", "hook", "the handle of a mug"),
-    DemoSpec("water bottle", "pinch", "a water bottle"),
+    DemoSpec("pitcher", "pinch", "the handle of a pitcher"),
     DemoSpec("water bottle", "tripod", "a water bottle"),
     DemoSpec("cracker box", "lumbrical", "a cracker box"),
 )
