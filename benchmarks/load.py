@@ -19,7 +19,7 @@ Peak RSS of each process is sampled with psutil every --sample-s in a thread; me
 before (after the warm-up requests) and after the run (after --settle-s) gives the growth.
 `--router-shared-memory on` starts the router with Zenoh shared memory as before the fix
 of issue 9 (each new client session's 16 MiB SHM pool then stays mapped in the router and
-the planner: see `lensdff.shared.router`), to compare. The last line is machine-readable:
+the planner: see `lensdff.app.router`), to compare. The last line is machine-readable:
 `requests=… answered=… busy=… lost=… duplicated=… p50_ms=… p95_ms=… p99_ms=… mem_growth_pct=…`
 
     .venv/bin/python benchmarks/load.py                    # 8 clients x 25 requests
@@ -44,6 +44,10 @@ from pathlib import Path
 import numpy as np
 import psutil
 import zenoh
+from lensdff.app.main_job import usable_demos
+from lensdff.app.record import NoHoldingGraspError, record_demo, scene_of
+from lensdff.app.router import SHARED_MEMORY_ENV
+from lensdff.app.stack import LocalStack, free_port
 from lensdff.shared.client import Client, RequestMeta
 from lensdff.shared.codec import decode, encode
 from lensdff.shared.messages import (
@@ -54,10 +58,6 @@ from lensdff.shared.messages import (
     ObserveReply,
     ObserveRequest,
 )
-from lensdff.shared.pipeline.main_job import usable_demos
-from lensdff.shared.pipeline.record import NoHoldingGraspError, record_demo, scene_of
-from lensdff.shared.router import SHARED_MEMORY_ENV
-from lensdff.shared.stack import LocalStack, free_port
 
 
 @dataclass(frozen=True)

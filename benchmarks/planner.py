@@ -43,8 +43,8 @@ from lensdff.planner.optimize import (
     dense_energy,
     optimize,
 )
+from lensdff.planner.sampler import sample_grasps
 from lensdff.shared.grasping.features import Field
-from lensdff.shared.grasping.sampler import sample_grasps
 from lensdff.shared.hand.grasp import matrix_from_rotation_6d, rotation_6d_from_matrix
 from lensdff.shared.hand.primitives import joints_from_command
 
@@ -251,8 +251,8 @@ def measurements(repeats: int, dense_iterations: int) -> dict[str, float]:
 
 def grasp_success() -> dict[str, float]:
     """Held > 3 s of optimised (lensdff) vs sampled grasps on the benchmark's test scenes."""
-    from lensdff.shared.pipeline.main_job import _stack_for, benchmark, ensure_demos
-    from lensdff.shared.stack import default_run_dir
+    from lensdff.app.main_job import _stack_for, benchmark, ensure_demos
+    from lensdff.app.stack import default_run_dir
 
     stack, started_here = _stack_for(default_run_dir())
     try:

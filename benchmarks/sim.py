@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import sys
 
-from lensdff.shared.pipeline.main_job import main
+from lensdff.app.main_job import main
 
 if __name__ == "__main__":
     sys.exit(main(sys.argv[1:]))

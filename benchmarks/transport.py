@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
+from lensdff.app.stack import LocalStack, free_port
 from lensdff.shared.config import ZenohSettings
 from lensdff.shared.messages import PingReply, PingRequest
 from lensdff.shared.session import open_session
-from lensdff.shared.stack import LocalStack, free_port
 from tqdm import tqdm
 
 SIZES = {"1kb": 1_000, "1mb": 1_000_000, "10mb": 10_000_000}

@@ -42,6 +42,7 @@ RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml
     && rm /tmp/requirements.txt
 
 COPY shared ./shared
+COPY app ./app
 COPY services ./services
 RUN pip install --no-cache-dir --no-deps . && rm -rf /app/build
 

@@ -7,9 +7,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from lensdff.app.stack import LocalStack, free_port
 from lensdff.shared.client import Client
 from lensdff.shared.keys import SERVICES
-from lensdff.shared.stack import LocalStack, free_port
 
 
 def make_stack(

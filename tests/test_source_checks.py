@@ -1,6 +1,6 @@
 """Static checks of the source: ruff's lint rules and mypy's types (pyproject.toml's settings).
 
-The source tree (services/<name>/, shared/) is installed under other import names
+The source tree (services/<name>/, shared/, app/) is installed under other import names
 (`lensdff.planner`, `lensdff.shared`, pyproject's `package-dir`), which mypy cannot map
 from the tree itself; it checks a folder of links that has the installed layout.
 """
@@ -13,7 +13,7 @@ import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SOURCES = ["services", "shared", "benchmarks", "tests", "scripts"]
+SOURCES = ["services", "shared", "app", "benchmarks", "tests", "scripts"]
 
 
 def _run(*command: str, cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:

@@ -44,6 +44,12 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
+from lensdff.planner.sampler import (
+    SampledGrasps,
+    SamplerConfig,
+    check_primitive,
+    sample_grasps,
+)
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.grasping.features import (
     FeatureConfig,
@@ -51,12 +57,6 @@ from lensdff.shared.grasping.features import (
     FieldReader,
     neighbour_planes,
     weighted_scalars_planes,
-)
-from lensdff.shared.grasping.sampler import (
-    SampledGrasps,
-    SamplerConfig,
-    check_primitive,
-    sample_grasps,
 )
 from lensdff.shared.hand.grasp import matrix_from_rotation_6d, rotation_6d_from_matrix
 from lensdff.shared.hand.model import hand_model

@@ -11,9 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from lensdff.app.record import record_demo, scene_of
 from lensdff.shared import messages as m
 from lensdff.shared.client import Client
-from lensdff.shared.pipeline.record import record_demo, scene_of
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ import numpy as np
 import pytest
 import zenoh
 from grasp_check import record_then_grasp
+from lensdff.app.stack import free_port, tail
 from lensdff.distill.service import DistillSettings
 from lensdff.shared import messages as m
 from lensdff.shared.client import Client
@@ -38,7 +39,6 @@ from lensdff.shared.codec import ENCODING_FRAME, ENCODING_JSON, decode
 from lensdff.shared.config import RuntimeSettings, ZenohSettings
 from lensdff.shared.errors import UnavailableError
 from lensdff.shared.keys import DEFAULT_PREFIX, SERVICES
-from lensdff.shared.stack import free_port, tail
 from test_static import (
     COMPOSE,
     COMPOSE_TLS,

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import pytest
 from conftest import make_stack
+from lensdff.app.stack import LocalStack
 from lensdff.distill.domain import MINILM_BACKEND
 from lensdff.distill.store import DB_FILENAME
 from lensdff.shared import messages as m
@@ -36,7 +37,6 @@ from lensdff.shared.errors import (
 from lensdff.shared.keys import SERVICES
 from lensdff.shared.sim.camera import observe, test_views
 from lensdff.shared.sim.scene import make_scene
-from lensdff.shared.stack import LocalStack
 
 pytestmark = pytest.mark.slow
 

@@ -42,12 +42,12 @@ from grasps import can_wrap
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+from lensdff.app.stack import LocalStack
 from lensdff.shared import codec
 from lensdff.shared import messages as m
 from lensdff.shared.client import Client
 from lensdff.shared.errors import LensdffError, NotFoundError
 from lensdff.shared.keys import SERVICES
-from lensdff.shared.stack import LocalStack
 from lensdff.shared.verbs import VerbContract, contracts
 from strategies import (
     MESSAGES,

@@ -36,16 +36,16 @@ import numpy as np
 import psutil
 import pytest
 from conftest import make_stack
+from lensdff.app import main_job
+from lensdff.app.failures import FAILURES_FILE, failure_key
+from lensdff.app.plan import TEST_SCENES, demo_specs, quick_first
+from lensdff.app.record import RecordSettings, perceive_each
+from lensdff.app.report import picture_name
+from lensdff.app.stack import LocalStack
 from lensdff.shared import messages as m
 from lensdff.shared.config import ENV as RUNTIME_ENV
-from lensdff.shared.pipeline import main_job
-from lensdff.shared.pipeline.failures import FAILURES_FILE, failure_key
-from lensdff.shared.pipeline.plan import TEST_SCENES, demo_specs, quick_first
-from lensdff.shared.pipeline.record import RecordSettings, perceive_each
-from lensdff.shared.pipeline.report import picture_name
 from lensdff.shared.sim.camera import demo_views, observe
 from lensdff.shared.sim.scene import make_scene
-from lensdff.shared.stack import LocalStack
 
 pytestmark = pytest.mark.slow
 
@@ -166,7 +166,7 @@ def home(tmp_path: Path) -> Iterator[Path]:
 def _lensdff() -> list[str]:
     """The console script a user types, next to this interpreter (else `python -m`)."""
     script = Path(sys.executable).with_name("lensdff")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "lensdff.shared.cli"]
+    return [str(script)] if script.exists() else [sys.executable, "-m", "lensdff.app.cli"]
 
 
 def _success_rows(results_md: str) -> dict[str, list[str]]:

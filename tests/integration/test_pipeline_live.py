@@ -9,13 +9,13 @@ import json
 
 import numpy as np
 import pytest
+from lensdff.app.record import record_demo, scene_of
+from lensdff.app.stack import LocalStack
 from lensdff.shared import messages as m
 from lensdff.shared.client import Client
 from lensdff.shared.errors import BadRequestError, NotFoundError, UnavailableError
-from lensdff.shared.pipeline.record import record_demo, scene_of
 from lensdff.shared.sim.camera import observe, test_views
 from lensdff.shared.sim.scene import make_scene
-from lensdff.shared.stack import LocalStack
 
 pytestmark = pytest.mark.slow
 
@@ -147,7 +147,7 @@ def test_record_demo_then_grasp_a_novel_object(client: Client) -> None:
 
 
 def test_demo_validation_tallies_are_stored_and_listed(client: Client) -> None:
-    from lensdff.shared.pipeline.validation import jobs_for, store_tallies, validate_demos
+    from lensdff.app.validation import jobs_for, store_tallies, validate_demos
 
     listed = client.request("distill", "demos/list", m.DemoListRequest(primitive="cylindrical"))
     assert isinstance(listed, m.DemoList)
@@ -208,10 +208,10 @@ def test_grasp_names_perception_when_it_is_down(private_stack: LocalStack) -> No
 
 
 def test_benchmark_runs_a_scene_and_writes_the_report(client: Client, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from lensdff.shared.pipeline.bench import run_benchmark
-    from lensdff.shared.pipeline.figures import field_pictures
-    from lensdff.shared.pipeline.plan import TEST_SCENES
-    from lensdff.shared.pipeline.report import grasp_pictures, write_report
+    from lensdff.app.bench import run_benchmark
+    from lensdff.app.figures import field_pictures
+    from lensdff.app.plan import TEST_SCENES
+    from lensdff.app.report import grasp_pictures, write_report
 
     # Needs the cylindrical demo recorded above; a target whose primitive has no demo comes
     # back as a typed not_found outcome, the others as evaluated grasps.
@@ -246,10 +246,10 @@ def _cli(stack: LocalStack, *args: str, timeout_s: float = 300):  # type: ignore
     import subprocess
     import sys
 
-    from lensdff.shared.stack import stack_env
+    from lensdff.app.stack import stack_env
 
     return subprocess.run(
-        [sys.executable, "-m", "lensdff.shared.cli", *args],
+        [sys.executable, "-m", "lensdff.app.cli", *args],
         env={**os.environ, **stack_env(stack)},
         capture_output=True,
         text=True,
@@ -333,10 +333,10 @@ def test_demo_defaults_records_what_the_store_lacks_and_keeps_the_cache(
     import sys
     from pathlib import Path
 
-    from lensdff.shared.pipeline import main_job
-    from lensdff.shared.pipeline.failures import FAILURES_FILE, failure_key
-    from lensdff.shared.pipeline.plan import demo_specs
-    from lensdff.shared.pipeline.record import RecordSettings
+    from lensdff.app import main_job
+    from lensdff.app.failures import FAILURES_FILE, failure_key
+    from lensdff.app.plan import demo_specs
+    from lensdff.app.record import RecordSettings
 
     home = tmp_path / "home"
     home.mkdir()

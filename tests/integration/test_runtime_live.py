@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import zenoh
 from conftest import make_stack
+from lensdff.app.stack import LocalStack
 from lensdff.shared import codec
 from lensdff.shared import messages as m
 from lensdff.shared.client import Client
@@ -27,7 +28,6 @@ from lensdff.shared.errors import (
     UnavailableError,
 )
 from lensdff.shared.keys import SERVICES
-from lensdff.shared.stack import LocalStack
 
 pytestmark = pytest.mark.slow
 
@@ -256,7 +256,7 @@ def test_service_waits_for_a_late_router(tmp_path) -> None:
 
 
 def test_stack_cli_up_health_down(tmp_path) -> None:
-    from lensdff.shared.stack import free_port
+    from lensdff.app.stack import free_port
 
     port = str(free_port())
     env = {
@@ -264,7 +264,7 @@ def test_stack_cli_up_health_down(tmp_path) -> None:
         "LENSDFF_HOME": str(tmp_path),
         "LENSDFF_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}",
     }
-    lensdff = [sys.executable, "-m", "lensdff.shared.cli"]
+    lensdff = [sys.executable, "-m", "lensdff.app.cli"]
 
     def run(*args: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run(
@@ -305,7 +305,7 @@ def test_pipeline_commands_use_the_stack_behind_a_named_router(stack: LocalStack
     typed error naming the missing service."""
     from argparse import Namespace
 
-    from lensdff.shared.pipeline.main_job import pipeline_client
+    from lensdff.app.main_job import pipeline_client
 
     args = Namespace(zenoh_connect=stack.endpoint, prefix=stack.prefix, run_dir=None)
     with pipeline_client(args) as remote:
@@ -325,7 +325,7 @@ def test_a_partly_dead_local_stack_is_stopped_before_a_new_one_starts(
     forgotten service answers beside the new stack's."""
     from argparse import Namespace
 
-    from lensdff.shared.pipeline.main_job import pipeline_client
+    from lensdff.app.main_job import pipeline_client
 
     monkeypatch.setenv("LENSDFF_HOME", str(tmp_path / "home"))
     monkeypatch.delenv("LENSDFF_ZENOH_CONNECT", raising=False)

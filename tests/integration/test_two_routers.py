@@ -21,11 +21,11 @@ import numpy as np
 import pytest
 from conftest import make_stack
 from deploy.grasp_check import record_then_grasp
+from lensdff.app.stack import LocalStack, free_port, tail
 from lensdff.shared import messages as m
 from lensdff.shared.client import Client
 from lensdff.shared.errors import UnavailableError
 from lensdff.shared.keys import SERVICES
-from lensdff.shared.stack import LocalStack, free_port, tail
 
 pytestmark = pytest.mark.slow
 
@@ -62,7 +62,7 @@ def two_routers(tmp_path: Path) -> Iterator[TwoRouters]:
                 [
                     sys.executable,
                     "-m",
-                    "lensdff.shared.router",
+                    "lensdff.app.router",
                     "--listen",
                     robot_host.endpoint,
                     "--connect",

@@ -6,13 +6,13 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from lensdff.app.bench import layout_seed
+from lensdff.app.plan import TEST_SCENES
 from lensdff.perception.config import DEFAULT_THRESHOLDS
 from lensdff.perception.embedded import load_embedded_backend
 from lensdff.perception.segment import DEFAULT_CONFIG, segment
 from lensdff.perception.service import library_category_check
 from lensdff.shared.errors import NotFoundError
-from lensdff.shared.pipeline.bench import layout_seed
-from lensdff.shared.pipeline.plan import TEST_SCENES
 from lensdff.shared.sim.camera import render_ground_truth_mask, render_observation, test_views
 from lensdff.shared.sim.scene import build_world, direct_client, make_scene
 

@@ -30,10 +30,10 @@ from lensdff.planner.optimize import (
     pushed_target,
     sample_only,
 )
+from lensdff.planner.sampler import SampledGrasps, sample_grasps
 from lensdff.planner.service import planner_config_from_env
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.grasping.features import FeatureConfig, Field
-from lensdff.shared.grasping.sampler import SampledGrasps, sample_grasps
 from lensdff.shared.hand import primitive_mapping
 from lensdff.shared.hand.params import JOINT_LOWER_RAD, JOINT_UPPER_RAD
 from lensdff.shared.hand.primitives import command_from_joints_np, joints_from_command_np

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from lensdff.shared.errors import BadRequestError
-from lensdff.shared.grasping.sampler import (
+from lensdff.planner.sampler import (
     APPROACH_TILT_RAD,
     GRASP_CENTRE_PALM_M,
     SamplerConfig,
@@ -13,6 +12,7 @@ from lensdff.shared.grasping.sampler import (
     hand_min_height,
     sample_grasps,
 )
+from lensdff.shared.errors import BadRequestError
 from lensdff.shared.hand import primitive_mapping
 from lensdff.shared.messages import PRIMITIVES
 

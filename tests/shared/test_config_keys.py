@@ -102,7 +102,7 @@ def test_every_service_has_health_and_ping_contracts() -> None:
 
 def test_schema_command_prints_every_message() -> None:
     result = subprocess.run(
-        [sys.executable, "-m", "lensdff.shared.cli", "schema"],
+        [sys.executable, "-m", "lensdff.app.cli", "schema"],
         capture_output=True,
         text=True,
         check=True,

@@ -21,10 +21,10 @@ import tempfile
 from dataclasses import asdict
 from pathlib import Path
 
+from lensdff.app.plan import DemoSpec
+from lensdff.app.record import RecordSettings
 from lensdff.shared import __version__
 from lensdff.shared.config import lensdff_home
-from lensdff.shared.pipeline.plan import DemoSpec
-from lensdff.shared.pipeline.record import RecordSettings
 
 log = logging.getLogger(__name__)
 

@@ -1,5 +1,5 @@
 """`lensdff tune tau`: choose Eq. 2's threshold by grasp success in simulation (real2sim).
-(`lensdff tune demos`, each demo's validation tally: shared/pipeline/validation.py.)
+(`lensdff tune demos`, each demo's validation tally: app/validation.py.)
 
 The validation split is the demo objects only (never a test object): each demo object is
 grasped, prompted as in its demo, with the demos of the *other* objects (its own are
@@ -19,20 +19,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from lensdff.shared.client import Client
-from lensdff.shared.errors import LensdffError
-from lensdff.shared.messages import (
-    GraspRequest,
-    Health,
-    ObserveReply,
-    ObserveRequest,
-    TauReply,
-    TauRequest,
-)
-from lensdff.shared.pipeline.main_job import ensure_demos, pipeline_client, usable_demos
-from lensdff.shared.pipeline.plan import demo_specs
-from lensdff.shared.pipeline.record import scene_of
-from lensdff.shared.pipeline.validation import (
+from lensdff.app.main_job import ensure_demos, pipeline_client, usable_demos
+from lensdff.app.plan import demo_specs
+from lensdff.app.record import scene_of
+from lensdff.app.validation import (
     MIN_VALIDATION_GRASPS,
     SEPARATION_STANDARD_ERRORS,
     VALIDATION_LAYOUTS,
@@ -42,6 +32,16 @@ from lensdff.shared.pipeline.validation import (
     tally_chart,
     tally_table,
     validation_layouts_arg,
+)
+from lensdff.shared.client import Client
+from lensdff.shared.errors import LensdffError
+from lensdff.shared.messages import (
+    GraspRequest,
+    Health,
+    ObserveReply,
+    ObserveRequest,
+    TauReply,
+    TauRequest,
 )
 from tqdm import tqdm
 

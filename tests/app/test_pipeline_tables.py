@@ -9,13 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from lensdff.app.bench import BenchmarkResult, TargetOutcome
+from lensdff.app.main_job import summary_line
+from lensdff.app.plan import DEMO_OBJECTS, TEST_OBJECTS, TEST_SCENES
+from lensdff.app.report import write_report
+from lensdff.app.tune import ValidationOutcome, best_tau, success_curve
 from lensdff.distill.service import read_tau_file, write_tau_file
 from lensdff.shared.errors import BadRequestError
-from lensdff.shared.pipeline.bench import BenchmarkResult, TargetOutcome
-from lensdff.shared.pipeline.main_job import summary_line
-from lensdff.shared.pipeline.plan import DEMO_OBJECTS, TEST_OBJECTS, TEST_SCENES
-from lensdff.shared.pipeline.report import write_report
-from lensdff.shared.pipeline.tune import ValidationOutcome, best_tau, success_curve
 
 
 def _outcome(method: str, layout: int, held: list[float], error: str | None = None):
@@ -155,8 +155,8 @@ def test_benchmark_objects_are_disjoint_and_in_the_library() -> None:
 
 
 def test_grasp_pictures_are_written_for_the_best_grasps(tmp_path: Path) -> None:
+    from lensdff.app.report import grasp_pictures
     from lensdff.evaluator.render import example_wrap
-    from lensdff.shared.pipeline.report import grasp_pictures
     from lensdff.shared.sim.scene import make_scene
 
     scene = make_scene(3, ["soup can"], n_objects=1)
@@ -174,8 +174,8 @@ def test_grasp_pictures_are_written_for_the_best_grasps(tmp_path: Path) -> None:
 
 def test_grasp_pictures_show_the_first_layout_of_a_run_without_layout_0(tmp_path: Path) -> None:
     # `--layouts 300-302` has no layout 0: the pictures are of layout 300, not absent.
+    from lensdff.app.report import grasp_pictures
     from lensdff.evaluator.render import example_wrap
-    from lensdff.shared.pipeline.report import grasp_pictures
     from lensdff.shared.sim.scene import make_scene
 
     scenes = {seed: make_scene(seed, ["soup can"], n_objects=1) for seed in (5, 6)}
@@ -195,7 +195,7 @@ def test_grasp_pictures_show_the_first_layout_of_a_run_without_layout_0(tmp_path
 
 
 def test_findings_say_plainly_what_is_not_met() -> None:
-    from lensdff.shared.pipeline.report import findings
+    from lensdff.app.report import findings
 
     result = BenchmarkResult(
         outcomes=[
@@ -215,7 +215,7 @@ def test_findings_say_plainly_what_is_not_met() -> None:
 
 
 def test_findings_judge_the_representation_ablation() -> None:
-    from lensdff.shared.pipeline.report import findings
+    from lensdff.app.report import findings
 
     def result(multiview: list[float], single: list[float]) -> BenchmarkResult:
         return BenchmarkResult(
@@ -240,7 +240,7 @@ def test_findings_judge_the_representation_ablation() -> None:
 
 
 def test_figure_helpers_project_and_colour_consistently() -> None:
-    from lensdff.shared.pipeline.figures import project, shared_pca_colours
+    from lensdff.app.figures import project, shared_pca_colours
 
     K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
     T_world_camera = np.eye(4)
@@ -257,7 +257,7 @@ def test_figure_helpers_project_and_colour_consistently() -> None:
 
 
 def test_the_reproduce_line_carries_the_settings_that_change_the_run(monkeypatch) -> None:
-    from lensdff.shared.pipeline.main_job import _command_line
+    from lensdff.app.main_job import _command_line
 
     monkeypatch.setattr("sys.argv", ["/venv/bin/lensdff", "benchmark", "--layouts", "3-5"])
     monkeypatch.setenv("LENSDFF_PLANNER_ITERATIONS", "5")

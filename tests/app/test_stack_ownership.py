@@ -6,8 +6,8 @@ import argparse
 from pathlib import Path
 
 import pytest
-from lensdff.shared.pipeline import main_job
-from lensdff.shared.stack import LocalStack
+from lensdff.app import main_job
+from lensdff.app.stack import LocalStack
 
 
 class _Stopped(BaseException):

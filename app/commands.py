@@ -23,6 +23,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from lensdff.app.record import (
+    RecordSettings,
+    perceive_each,
+    record_demo,
+    scene_of,
+)
 from lensdff.shared.client import Client
 from lensdff.shared.config import runtime_settings
 from lensdff.shared.errors import BadRequestError
@@ -46,12 +52,6 @@ from lensdff.shared.messages import (
     PerceiveReply,
     Primitive,
     Scene,
-)
-from lensdff.shared.pipeline.record import (
-    RecordSettings,
-    perceive_each,
-    record_demo,
-    scene_of,
 )
 
 MAX_VIEWS = 32
@@ -235,7 +235,7 @@ def demo_main(args: argparse.Namespace) -> int:
             )
             print(f"recorded {summary.demo_id}")
         elif args.demo_command == "defaults":
-            from lensdff.shared.pipeline.main_job import ensure_demos
+            from lensdff.app.main_job import ensure_demos
 
             # The cache of `lensdff run --full`: what is stored, and the specs that found
             # no holding grasp before, are not searched again.

@@ -6,9 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pybullet
-from lensdff.shared.hand.primitives import closed_joints
-from lensdff.shared.hand.pybullet_hand import load_hand, reset_joints
-from lensdff.shared.hand.render_primitives import (
+from lensdff.app.render_primitives import (
     BACKGROUND_RGB,
     BEGIN_MARKER,
     END_MARKER,
@@ -16,6 +14,8 @@ from lensdff.shared.hand.render_primitives import (
     primitives_markdown,
     render_hand,
 )
+from lensdff.shared.hand.primitives import closed_joints
+from lensdff.shared.hand.pybullet_hand import load_hand, reset_joints
 from lensdff.shared.messages import PRIMITIVES
 
 

@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from lensdff.app.stack import LocalStack, port_in_use
 from lensdff.shared.errors import UnavailableError
-from lensdff.shared.stack import LocalStack, port_in_use
 
 
 def test_a_taken_port_is_refused_before_anything_starts(tmp_path: Path) -> None:
@@ -44,7 +44,7 @@ def test_a_process_started_but_not_yet_recorded_is_stopped_by_down(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A signal between a process's start and its entry in stack.json leaves nothing."""
-    from lensdff.shared import stack as stack_module
+    from lensdff.app import stack as stack_module
 
     class Cut(BaseException):
         pass

@@ -3,8 +3,8 @@ so rather than create an empty store there and report 0 demos exported."""
 
 from __future__ import annotations
 
+from lensdff.app.cli import main
 from lensdff.distill.store import DB_FILENAME, DemoStore
-from lensdff.shared.cli import main
 
 
 def test_export_from_a_folder_without_a_store_names_it_and_creates_nothing(tmp_path, capsys):

@@ -63,7 +63,7 @@ def port_in_use(port: int) -> bool:
 
 def _command(name: str, endpoint: str) -> list[str]:
     if name == ROUTER:
-        return [sys.executable, "-m", "lensdff.shared.router", "--listen", endpoint]
+        return [sys.executable, "-m", "lensdff.app.router", "--listen", endpoint]
     return [sys.executable, "-m", f"lensdff.{name}.service"]
 
 

@@ -4,7 +4,7 @@
 import numpy as np
 import pybullet
 import pytest
-from lensdff.shared.pipeline.record import named_part_surface
+from lensdff.app.record import named_part_surface
 from lensdff.shared.sim.objects.library import default_library
 from lensdff.shared.sim.scene import build_world, direct_client, make_scene, scene_object
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 
 import pytest
+from lensdff.app.bench import MAX_LAYOUT, layout_seed
+from lensdff.app.main_job import add_arguments, layouts_arg
+from lensdff.app.plan import TEST_SCENES
 from lensdff.perception.training import TRAINING_SEED_MIN
-from lensdff.shared.pipeline.bench import MAX_LAYOUT, layout_seed
-from lensdff.shared.pipeline.main_job import add_arguments, layouts_arg
-from lensdff.shared.pipeline.plan import TEST_SCENES
 
 
 @pytest.mark.parametrize(

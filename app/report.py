@@ -15,7 +15,7 @@ from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
-from lensdff.shared.pipeline.bench import BUCKETS, BenchmarkResult
+from lensdff.app.bench import BUCKETS, BenchmarkResult
 
 
 def picture_name(kind: str, scene_seed: int, target: str) -> str:

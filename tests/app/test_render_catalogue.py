@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from lensdff.shared.sim import render_catalogue
+from lensdff.app import render_catalogue
 from lensdff.shared.sim.objects import ObjectLibrary
 from PIL import Image
 

@@ -7,11 +7,11 @@ import sys
 from pathlib import Path
 
 import pytest
+from lensdff.app import bench
+from lensdff.app.bench import TargetOutcome
+from lensdff.app.main_job import _targets_arg
+from lensdff.app.plan import TEST_SCENES
 from lensdff.shared import messages as m
-from lensdff.shared.pipeline import bench
-from lensdff.shared.pipeline.bench import TargetOutcome
-from lensdff.shared.pipeline.main_job import _targets_arg
-from lensdff.shared.pipeline.plan import TEST_SCENES
 
 
 class _Evaluator:
@@ -64,7 +64,7 @@ def test_target_names_are_checked_against_the_test_targets() -> None:
 
 def test_an_unknown_target_is_refused_before_any_stack_starts(tmp_path: Path) -> None:
     run = subprocess.run(
-        [sys.executable, "-m", "lensdff.shared.cli", "benchmark", "--targets", "spoon"]
+        [sys.executable, "-m", "lensdff.app.cli", "benchmark", "--targets", "spoon"]
         + ["--run-dir", str(tmp_path / "stack")],
         capture_output=True,
         text=True,

@@ -25,6 +25,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from lensdff.app.bench import LAYOUT_SEED_STEP, parse_layouts
+from lensdff.app.plan import DEMO_SCENES, TEST_SCENE_SEED, DemoScene, DemoSpec
+from lensdff.app.record import HOLD_BUCKET, scene_of
 from lensdff.shared.client import Client
 from lensdff.shared.errors import LensdffError
 from lensdff.shared.messages import (
@@ -39,9 +42,6 @@ from lensdff.shared.messages import (
     ObserveRequest,
     Scene,
 )
-from lensdff.shared.pipeline.bench import LAYOUT_SEED_STEP, parse_layouts
-from lensdff.shared.pipeline.plan import DEMO_SCENES, TEST_SCENE_SEED, DemoScene, DemoSpec
-from lensdff.shared.pipeline.record import HOLD_BUCKET, scene_of
 from tqdm import tqdm
 
 # Layout k of a demo scene has seed `scene.seed + LAYOUT_SEED_STEP * k`, as the test

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from lensdff.app.bench import BenchmarkResult, TargetOutcome
+from lensdff.app.report import picture_name
 from lensdff.shared.client import Client
 from lensdff.shared.errors import LensdffError
 from lensdff.shared.messages import (
@@ -36,8 +38,6 @@ from lensdff.shared.messages import (
     PerceiveRequest,
     Scene,
 )
-from lensdff.shared.pipeline.bench import BenchmarkResult, TargetOutcome
-from lensdff.shared.pipeline.report import picture_name
 
 log = logging.getLogger(__name__)
 

@@ -20,6 +20,8 @@ from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from lensdff.app.plan import TEST_SCENES, TestScene, TestTarget
+from lensdff.app.record import scene_of
 from lensdff.shared.client import Client
 from lensdff.shared.errors import LensdffError
 from lensdff.shared.messages import (
@@ -31,8 +33,6 @@ from lensdff.shared.messages import (
     ObserveRequest,
     Scene,
 )
-from lensdff.shared.pipeline.plan import TEST_SCENES, TestScene, TestTarget
-from lensdff.shared.pipeline.record import scene_of
 
 METHODS: tuple[str, ...] = ("sampler", "none", "enhance", "lensdff")
 # Beyond the alignment ablations: multi-view test clouds (every test view that shows the

@@ -5,15 +5,15 @@ from __future__ import annotations
 import argparse
 
 import pytest
-from lensdff.shared import messages as m
-from lensdff.shared.pipeline.plan import DEMO_SCENES, TEST_SCENE_SEED, demo_specs
-from lensdff.shared.pipeline.validation import (
+from lensdff.app.plan import DEMO_SCENES, TEST_SCENE_SEED, demo_specs
+from lensdff.app.validation import (
     LAYOUT_SEED_STEP,
     MAX_VALIDATION_LAYOUT,
     jobs_for,
     needing_validation,
     validation_layouts_arg,
 )
+from lensdff.shared import messages as m
 
 
 def _demo(demo_id: str, object_name: str, primitive: str, grasps: int | None = None):
@@ -48,7 +48,7 @@ def test_a_demo_is_tried_on_every_spec_of_its_primitive_but_its_own_object():
 
 
 def test_a_demo_with_few_targets_gets_more_layouts_until_it_has_the_minimum_grasps():
-    from lensdff.shared.pipeline.validation import demo_layouts
+    from lensdff.app.validation import demo_layouts
 
     mug_hook = _demo("mug-hook", "mug", "hook")  # 2 other hook specs: 20 grasps a layout
     water_pinch = _demo("water-bottle-pinch", "water bottle", "pinch")  # 8: 80 a layout
@@ -92,8 +92,8 @@ def test_layouts_argument():
 
 
 def test_the_quick_demo_set_is_one_table_spec_per_needed_primitive_and_comes_first():
-    from lensdff.shared.pipeline.main_job import needed_primitives
-    from lensdff.shared.pipeline.plan import QUICK_DEMOS, quick_first
+    from lensdff.app.main_job import needed_primitives
+    from lensdff.app.plan import QUICK_DEMOS, quick_first
 
     specs = demo_specs()
     assert set(QUICK_DEMOS) <= {spec for _, spec in specs}
@@ -106,7 +106,7 @@ def test_the_quick_demo_set_is_one_table_spec_per_needed_primitive_and_comes_fir
 
 
 def test_the_tally_chart_is_a_png_with_a_bar_per_measured_demo(tmp_path):
-    from lensdff.shared.pipeline.validation import Tally, tally_chart, tally_table
+    from lensdff.app.validation import Tally, tally_chart, tally_table
 
     tallies = {
         "a": Tally(_demo("a", "mug", "pinch"), held=30, grasps=80, targets=8),
@@ -121,7 +121,7 @@ def test_the_tally_chart_is_a_png_with_a_bar_per_measured_demo(tmp_path):
 
 
 def _tripod_tallies(held: dict[str, int], grasps: int, layouts: set[int]):
-    from lensdff.shared.pipeline.validation import Tally
+    from lensdff.app.validation import Tally
 
     objects = {"bowl": "bowl", "water": "water bottle", "mug": "mug"}
     return {
@@ -133,7 +133,7 @@ def _tripod_tallies(held: dict[str, int], grasps: int, layouts: set[int]):
 
 
 def test_demos_within_a_standard_error_of_the_leader_are_too_close_to_tell_apart():
-    from lensdff.shared.pipeline.validation import close_to_leader, rate_gap_standard_error
+    from lensdff.app.validation import close_to_leader, rate_gap_standard_error
 
     tallies = _tripod_tallies({"water": 61, "bowl": 64, "mug": 45}, 120, {0, 1, 2})
     pooled = 125 / 240
@@ -153,7 +153,7 @@ def test_demos_within_a_standard_error_of_the_leader_are_too_close_to_tell_apart
 
 
 def test_close_demos_get_the_next_layout_together_until_none_is_left():
-    from lensdff.shared.pipeline.validation import separating_jobs
+    from lensdff.app.validation import separating_jobs
 
     tallies = _tripod_tallies({"water": 61, "bowl": 64, "mug": 45}, 120, {0, 1, 2})
     jobs = separating_jobs(tallies, num_grasps=10, standard_errors=1.0)
@@ -167,7 +167,7 @@ def test_close_demos_get_the_next_layout_together_until_none_is_left():
 
 
 def test_validation_adds_rounds_only_while_the_leaders_are_too_close(monkeypatch):
-    from lensdff.shared.pipeline import validation
+    from lensdff.app import validation
 
     rates = {}  # demo_id -> held of 10 per request
 
@@ -201,7 +201,7 @@ def test_validation_adds_rounds_only_while_the_leaders_are_too_close(monkeypatch
 
 
 def test_separate_argument():
-    from lensdff.shared.pipeline.tune import standard_errors_arg
+    from lensdff.app.tune import standard_errors_arg
 
     assert standard_errors_arg("1.5") == 1.5 and standard_errors_arg("0") == 0.0
     for bad in ("-1", "nan", "inf", "x"):

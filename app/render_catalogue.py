@@ -1,8 +1,8 @@
 """Render the object library as a contact sheet, and print its table for docs/objects.md.
 
-    python -m lensdff.shared.sim.render_catalogue docs/img/objects
-    python -m lensdff.shared.sim.render_catalogue docs/img/objects --catalogue my_objects/
-    python -m lensdff.shared.sim.render_catalogue --table      # the markdown tables
+    python -m lensdff.app.render_catalogue docs/img/objects
+    python -m lensdff.app.render_catalogue docs/img/objects --catalogue my_objects/
+    python -m lensdff.app.render_catalogue --table      # the markdown tables
 
 Each tile is one instance (seed 0 unless --seed) standing alone on the table, seen from
 the robot's side, exactly as the camera module renders it.

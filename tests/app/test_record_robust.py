@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from lensdff.shared.pipeline.record import perturbed
+from lensdff.app.record import perturbed
 from scipy.spatial.transform import Rotation
 
 

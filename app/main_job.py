@@ -22,12 +22,7 @@ from collections.abc import Collection, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
-from lensdff.shared.client import Client
-from lensdff.shared.config import runtime_settings
-from lensdff.shared.errors import LensdffError, UnavailableError
-from lensdff.shared.keys import SERVICES
-from lensdff.shared.messages import DemoList, DemoListRequest, DemoSummary, Health
-from lensdff.shared.pipeline.bench import (
+from lensdff.app.bench import (
     ALL_METHODS,
     MAX_LAYOUT,
     METHODS,
@@ -36,29 +31,34 @@ from lensdff.shared.pipeline.bench import (
     parse_layouts,
     run_benchmark,
 )
-from lensdff.shared.pipeline.failures import DemoFailures, failure_key
-from lensdff.shared.pipeline.figures import field_pictures
-from lensdff.shared.pipeline.plan import (
+from lensdff.app.failures import DemoFailures, failure_key
+from lensdff.app.figures import field_pictures
+from lensdff.app.plan import (
     TEST_SCENES,
     DemoScene,
     DemoSpec,
     demo_specs,
     quick_first,
 )
-from lensdff.shared.pipeline.record import (
+from lensdff.app.record import (
     NoHoldingGraspError,
     RecordSettings,
     record_demo,
     scene_of,
 )
-from lensdff.shared.pipeline.report import grasp_pictures, success_table, write_report
-from lensdff.shared.pipeline.validation import (
+from lensdff.app.report import grasp_pictures, success_table, write_report
+from lensdff.app.stack import LocalStack, default_run_dir, free_port, port_in_use
+from lensdff.app.validation import (
     VALIDATION_LAYOUTS,
     needing_validation,
     run_validation,
     store_tallies,
 )
-from lensdff.shared.stack import LocalStack, default_run_dir, free_port, port_in_use
+from lensdff.shared.client import Client
+from lensdff.shared.config import runtime_settings
+from lensdff.shared.errors import LensdffError, UnavailableError
+from lensdff.shared.keys import SERVICES
+from lensdff.shared.messages import DemoList, DemoListRequest, DemoSummary, Health
 from tqdm import tqdm
 
 QUICK_METHODS = ("sampler", "lensdff")

@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from lensdff.app.stack import LocalStack, default_run_dir, stack_env
 from lensdff.shared import __version__
 from lensdff.shared.client import Client
 from lensdff.shared.config import (
@@ -24,7 +25,6 @@ from lensdff.shared.errors import LensdffError
 from lensdff.shared.keys import SERVICES
 from lensdff.shared.messages import Health, PingReply, PingRequest, message_types, part_types
 from lensdff.shared.runtime import configure_logging
-from lensdff.shared.stack import LocalStack, default_run_dir, stack_env
 
 
 def _runtime_parent() -> argparse.ArgumentParser:
@@ -73,8 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     commands.add_parser("router", help="run the embedded zenoh router (see lensdff-router)")
 
-    from lensdff.shared.pipeline import commands as jobs
-    from lensdff.shared.pipeline import main_job
+    from lensdff.app import commands as jobs
+    from lensdff.app import main_job
 
     run = commands.add_parser(
         "run",
@@ -92,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
         "grasp", parents=[runtime], help="grasp an object of a simulated scene via the planner"
     )
     jobs.add_grasp_arguments(grasp)
-    from lensdff.shared.pipeline import tune
+    from lensdff.app import tune
 
     tune_parser = commands.add_parser(
         "tune",
@@ -108,7 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["router"]:
-        from lensdff.shared.router import main as router_main
+        from lensdff.app.router import main as router_main
 
         return router_main(argv[1:])
     if argv[:1] == ["train-vision"]:
@@ -134,19 +134,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "schema":
             return _schema(args)
         if args.command in ("run", "benchmark"):
-            from lensdff.shared.pipeline.main_job import run
+            from lensdff.app.main_job import run
 
             return run(args, main_job=args.command == "run")
         if args.command == "tune":
-            from lensdff.shared.pipeline.tune import main as tune_main
+            from lensdff.app.tune import main as tune_main
 
             return tune_main(args)
         if args.command == "demo":
-            from lensdff.shared.pipeline.commands import demo_main
+            from lensdff.app.commands import demo_main
 
             return demo_main(args)
         if args.command == "grasp":
-            from lensdff.shared.pipeline.commands import grasp_main
+            from lensdff.app.commands import grasp_main
 
             return grasp_main(args)
     except LensdffError as error:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from lensdff.shared import router
+from lensdff.app import router
 
 
 def test_shared_memory_is_off_by_default_and_can_be_turned_on() -> None:

@@ -4,11 +4,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from lensdff.app import main_job
+from lensdff.app.failures import DemoFailures, failure_key
+from lensdff.app.plan import DemoSpec, demo_specs
+from lensdff.app.record import NoHoldingGraspError, RecordSettings
 from lensdff.shared.messages import DemoList, DemoSummary, Health
-from lensdff.shared.pipeline import main_job
-from lensdff.shared.pipeline.failures import DemoFailures, failure_key
-from lensdff.shared.pipeline.plan import DemoSpec, demo_specs
-from lensdff.shared.pipeline.record import NoHoldingGraspError, RecordSettings
 
 SPEC = DemoSpec("hammer", "hook", "the handle of a hammer")
 
