@@ -14,9 +14,13 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, Literal
 
 import zenoh
 from lensdff.shared.keys import DEFAULT_PREFIX
+from lensdff.shared.settings import CommaList, Settings, SettingsError, load_settings
+from pydantic import BeforeValidator, Field
+from pydantic_settings import NoDecode
 
 DEFAULT_ROUTER_PORT = 7447
 DEFAULT_ROUTER_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}"
@@ -40,7 +44,7 @@ ENV: dict[str, tuple[str, str]] = {
         "in client mode)",
     ),
     "ZENOH_LISTEN": ("--listen", "comma-separated endpoints to listen on"),
-    "ZENOH_MULTICAST": ("--multicast", "1 to enable multicast scouting (default 0)"),
+    "ZENOH_MULTICAST": ("--multicast", "true to enable multicast scouting (default false)"),
     "ZENOH_CONFIG": ("--zenoh-config", "a zenoh JSON5 config file applied first (TLS, auth)"),
     "CONNECT_TIMEOUT_S": (
         "--connect-timeout-s",
@@ -135,39 +139,59 @@ def add_runtime_arguments(parser: argparse.ArgumentParser) -> None:
         group.add_argument(flag, dest=name.lower(), default=None, help=help_text)
 
 
+def _payload_limits(value: object) -> object:
+    return parse_payload_limits(value) if isinstance(value, str) else value
+
+
+class RuntimeEnv(Settings):
+    """The runtime's variables as typed fields (`ENV` is their flags and help)."""
+
+    prefix: str = Field(DEFAULT_PREFIX, min_length=1)
+    zenoh_mode: Literal["client", "peer", "router"] = "client"
+    zenoh_connect: CommaList = ()
+    zenoh_listen: CommaList = ()
+    zenoh_multicast: bool = False
+    zenoh_config: str | None = None
+    connect_timeout_s: float | None = Field(None, ge=0)  # None: the caller's default
+    workers: int = Field(2, ge=1)
+    queue_size: int = Field(16, ge=0)
+    max_payload: Annotated[dict[str, int], NoDecode, BeforeValidator(_payload_limits)] = {}
+    shutdown_grace_s: float = Field(10.0, ge=0)
+    log_level: Annotated[
+        Literal["DEBUG", "INFO", "WARNING", "ERROR"],
+        BeforeValidator(lambda value: value.upper() if isinstance(value, str) else value),
+    ] = "INFO"
+
+
 def runtime_settings(
     args: argparse.Namespace | None = None,
     env: Mapping[str, str] | None = None,
     *,
     connect_timeout_s: float = 10.0,
 ) -> RuntimeSettings:
-    """Settings from flags, then LENSDFF_* environment variables, then defaults."""
-    env = os.environ if env is None else env
+    """Settings from flags, then LENSDFF_* environment variables, then defaults.
 
-    def get(name: str) -> str | None:
-        flag_value = getattr(args, name.lower(), None) if args is not None else None
-        return flag_value if flag_value is not None else env.get(f"LENSDFF_{name}")
-
+    Raises `SettingsError` (a ValueError) naming the variable and the values it takes."""
     try:
-        zenoh_settings = ZenohSettings(
-            mode=get("ZENOH_MODE") or "client",
-            connect=_split(get("ZENOH_CONNECT")),
-            listen=_split(get("ZENOH_LISTEN")),
-            multicast=(get("ZENOH_MULTICAST") or "0").lower() in ("1", "true", "yes"),
-            config_file=get("ZENOH_CONFIG"),
-            connect_timeout_s=float(get("CONNECT_TIMEOUT_S") or connect_timeout_s),
-        )
-        settings = RuntimeSettings(
-            prefix=get("PREFIX") or DEFAULT_PREFIX,
-            zenoh=zenoh_settings,
-            workers=int(get("WORKERS") or 2),
-            queue_size=int(get("QUEUE_SIZE") or 16),
-            max_payload=parse_payload_limits(get("MAX_PAYLOAD") or ""),
-            shutdown_grace_s=float(get("SHUTDOWN_GRACE_S") or 10.0),
-            log_level=(get("LOG_LEVEL") or "INFO").upper(),
-        )
-    except ValueError as error:
-        raise ValueError(f"bad configuration: {error}") from None
-    if settings.workers < 1 or settings.queue_size < 0:
-        raise ValueError("bad configuration: workers must be >= 1 and queue size >= 0")
-    return settings
+        read = load_settings(RuntimeEnv, env, args)
+    except SettingsError as error:
+        raise SettingsError(f"bad configuration: {error}") from None
+    zenoh_settings = ZenohSettings(
+        mode=read.zenoh_mode,
+        connect=list(read.zenoh_connect),
+        listen=list(read.zenoh_listen),
+        multicast=read.zenoh_multicast,
+        config_file=read.zenoh_config,
+        connect_timeout_s=(
+            connect_timeout_s if read.connect_timeout_s is None else read.connect_timeout_s
+        ),
+    )
+    return RuntimeSettings(
+        prefix=read.prefix,
+        zenoh=zenoh_settings,
+        workers=read.workers,
+        queue_size=read.queue_size,
+        max_payload=dict(read.max_payload),
+        shutdown_grace_s=read.shutdown_grace_s,
+        log_level=read.log_level,
+    )

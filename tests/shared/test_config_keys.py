@@ -64,9 +64,18 @@ def test_flags_override_environment_which_overrides_defaults() -> None:
 @pytest.mark.parametrize(
     ("env", "fragment"),
     [
-        ({"LENSDFF_ZENOH_MODE": "server"}, "client, peer or router"),
-        ({"LENSDFF_WORKERS": "many"}, "bad configuration"),
-        ({"LENSDFF_WORKERS": "0"}, "workers must be >= 1"),
+        (
+            {"LENSDFF_ZENOH_MODE": "server"},
+            "LENSDFF_ZENOH_MODE='server'.*'client', 'peer' or 'router'",
+        ),
+        ({"LENSDFF_WORKERS": "many"}, "bad configuration: LENSDFF_WORKERS='many'.*integer"),
+        ({"LENSDFF_WORKERS": "nan"}, "LENSDFF_WORKERS='nan'.*integer"),
+        ({"LENSDFF_WORKERS": "0"}, "LENSDFF_WORKERS='0'.*greater than or equal to 1"),
+        ({"LENSDFF_SHUTDOWN_GRACE_S": "nan"}, "LENSDFF_SHUTDOWN_GRACE_S='nan'.*finite"),
+        (
+            {"LENSDFF_ZENOH_MULTICAST": "flase"},
+            "LENSDFF_ZENOH_MULTICAST='flase'.*true/false, on/off",
+        ),
     ],
 )
 def test_bad_configuration_is_a_clear_error(env: dict[str, str], fragment: str) -> None:
