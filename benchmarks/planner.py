@@ -44,7 +44,7 @@ from lensdff.planner.optimize import (
     optimize,
 )
 from lensdff.planner.sampler import sample_grasps
-from lensdff.shared.grasping.features import Field
+from lensdff.shared.grasping.features import FeatureField
 from lensdff.shared.hand.grasp import matrix_from_rotation_6d, rotation_6d_from_matrix
 from lensdff.shared.hand.primitives import joints_from_command
 
@@ -54,7 +54,7 @@ CLOUD_POINTS = 3000
 OBSTACLE_POINTS = 3000
 
 
-def can_field(count: int = CLOUD_POINTS, seed: int = 0) -> Field:
+def can_field(count: int = CLOUD_POINTS, seed: int = 0) -> FeatureField:
     """An upright can (radius 33 mm, height 100 mm) on z = 0, rank-one height scalars."""
     rng = np.random.default_rng(seed)
     side = int(count * 0.8)
@@ -74,7 +74,7 @@ def can_field(count: int = CLOUD_POINTS, seed: int = 0) -> Field:
     direction = rng.normal(size=FEATURE_DIM).astype(np.float32)
     direction /= np.linalg.norm(direction)
     scalars = (0.2 + 8.0 * points[:, 2]).astype(np.float32)
-    return Field(points, normals, scalars=scalars, direction=direction)
+    return FeatureField(points, normals, scalars=scalars, direction=direction)
 
 
 def neighbour_points(count: int = OBSTACLE_POINTS, seed: int = 2) -> np.ndarray:
@@ -101,15 +101,15 @@ def can_wrap_demo() -> DemoGrasp:
     return DemoGrasp(T, joints, "cylindrical")
 
 
-def raw_feature_field(field: Field, seed: int = 1) -> Field:
+def raw_feature_field(field: FeatureField, seed: int = 1) -> FeatureField:
     """`field`'s features made full-rank (N, D): what perception gives before alignment."""
     rng = np.random.default_rng(seed)
     features = field.dense_features() + 0.05 * rng.normal(size=(field.num_points, FEATURE_DIM))
-    return Field(field.points, field.normals, features=features.astype(np.float32))
+    return FeatureField(field.points, field.normals, features=features.astype(np.float32))
 
 
 def time_optimize(
-    field: Field,
+    field: FeatureField,
     demo: DemoGrasp,
     config: PlannerConfig,
     repeats: int,
@@ -126,7 +126,7 @@ def time_optimize(
 
 
 def time_neighbour_search(
-    field: Field, demo: DemoGrasp, config: PlannerConfig
+    field: FeatureField, demo: DemoGrasp, config: PlannerConfig
 ) -> tuple[float, float]:
     """(seconds in the neighbour search, seconds of the whole `optimize`) of one call: the
     search and what is cached with it (`_Problem.refresh`, every `refresh_every`
@@ -151,7 +151,9 @@ def time_neighbour_search(
     return spent[0], total
 
 
-def time_dense(field: Field, demo: DemoGrasp, config: PlannerConfig, iterations: int) -> float:
+def time_dense(
+    field: FeatureField, demo: DemoGrasp, config: PlannerConfig, iterations: int
+) -> float:
     """Seconds per iteration of the dense SparseDFF-style loop (module docstring)."""
     hand = HandPoints(PlannerConfig(fk_table_steps=None), "cylindrical")
     points = torch.as_tensor(field.points)

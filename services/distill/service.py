@@ -49,7 +49,8 @@ from lensdff.distill.domain import FeatureField as DomainField
 from lensdff.distill.store import DemoRecord, DemoStore
 from lensdff.shared.config import RuntimeSettings, lensdff_home
 from lensdff.shared.errors import BadRequestError, NotFoundError
-from lensdff.shared.grasping.features import Field, mean_grasp_feature
+from lensdff.shared.grasping.features import FeatureField as GraspField
+from lensdff.shared.grasping.features import mean_grasp_feature
 from lensdff.shared.hand.grasp import grasp_from_pose_np, pose_from_grasp_np
 from lensdff.shared.messages import (
     RETRIEVAL_RULES,
@@ -294,7 +295,7 @@ class DistillService(Service):
         grasp = request.grasp
         features = np.asarray(fused.features, np.float32)
         grasp_feature = mean_grasp_feature(
-            Field(points=fused.points_world, features=features),
+            GraspField(points=fused.points_world, features=features),
             grasp.T_world_palm,
             grasp.joints_target_rad,
         )

@@ -53,7 +53,7 @@ from lensdff.planner.sampler import (
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.grasping.features import (
     FeatureConfig,
-    Field,
+    FeatureField,
     FieldReader,
     neighbour_planes,
     weighted_scalars_planes,
@@ -291,13 +291,13 @@ class DenseNeighbours:
 
 
 def _check_inputs(
-    demo_field: Field, test_field: Field, demo: DemoGrasp, primitive: str
+    demo_field: FeatureField, test_field: FeatureField, demo: DemoGrasp, primitive: str
 ) -> Primitive:
     """The checked primitive, or BadRequestError naming what does not fit."""
     checked = check_primitive(primitive)
     for name, value in (("demo_field", demo_field), ("test_field", test_field)):
-        if not isinstance(value, Field):
-            raise BadRequestError(f"{name} must be a Field, got {type(value).__name__}")
+        if not isinstance(value, FeatureField):
+            raise BadRequestError(f"{name} must be a FeatureField, got {type(value).__name__}")
     if not isinstance(demo, DemoGrasp):
         raise BadRequestError(f"demo_grasp must be a DemoGrasp, got {type(demo).__name__}")
     if demo_field.dim != test_field.dim:
@@ -481,9 +481,9 @@ class _Problem:
 
     def __init__(
         self,
-        demo_field: Field,
+        demo_field: FeatureField,
         demo: DemoGrasp,
-        test_field: Field,
+        test_field: FeatureField,
         primitive: Primitive,
         initial: SampledGrasps,
         config: PlannerConfig,
@@ -645,9 +645,9 @@ class _Problem:
 
 
 def optimize(
-    demo_field: Field,
+    demo_field: FeatureField,
     demo_grasp: DemoGrasp,
-    test_field: Field,
+    test_field: FeatureField,
     primitive: str,
     config: PlannerConfig = PlannerConfig(),
     table_z: float | None = None,
@@ -657,7 +657,7 @@ def optimize(
     """Optimise `config.n_init` normal-based initial grasps on the test field toward the
     demo grasp's features; returns them ranked by final energy, lowest first.
 
-    demo_field, test_field: `Field`s of the same feature dimension (rank-one form for the
+    demo_field, test_field: `FeatureField`s of the same feature dimension (rank-one form for the
     scalar path); table_z: world z of the table top (world z up) for the sampler's check
     and the collision penalty; scene_points: (S, 3) world points of *other* objects, for the
     collision penalty; initial: grasps to start from instead of sampling (for tests and
@@ -690,9 +690,9 @@ def optimize(
 
 
 def plan_grasps(
-    demo_field: Field,
+    demo_field: FeatureField,
     demo_grasp: DemoGrasp,
-    test_field: Field,
+    test_field: FeatureField,
     primitive: str,
     num_grasps: int,
     config: PlannerConfig = PlannerConfig(),
@@ -815,7 +815,7 @@ def _rigid(T: np.ndarray) -> np.ndarray:
 
 
 def sample_only(
-    test_field: Field,
+    test_field: FeatureField,
     primitive: str,
     config: PlannerConfig = PlannerConfig(),
     table_z: float | None = None,
@@ -823,8 +823,8 @@ def sample_only(
     """The paper's "grasp sampler" baseline: `config.n_init` normal-based grasps, not
     optimised. Target joints: the primitive's closed shape pushed past by
     `contact_push_rad` (the sampler knows no contact); pre-shape: the sampled joints."""
-    if not isinstance(test_field, Field):
-        raise BadRequestError(f"test_field must be a Field, got {type(test_field).__name__}")
+    if not isinstance(test_field, FeatureField):
+        raise BadRequestError(f"test_field must be a FeatureField, got {type(test_field).__name__}")
     primitive = check_primitive(primitive)
     grasps = sample_grasps(
         test_field.points,

@@ -28,6 +28,7 @@ from lensdff.planner.optimize import (
     plan_grasps,
     sample_only,
 )
+from lensdff.shared import messages
 from lensdff.shared.config import RuntimeSettings
 from lensdff.shared.errors import (
     BadRequestError,
@@ -36,10 +37,9 @@ from lensdff.shared.errors import (
     RequestTimeoutError,
     UnavailableError,
 )
-from lensdff.shared.grasping.features import Field
+from lensdff.shared.grasping.features import FeatureField
 from lensdff.shared.messages import (
     CLOUD_VOXEL_M,
-    FeatureField,
     FieldReply,
     FieldRequest,
     Grasp,
@@ -92,10 +92,10 @@ def planner_config_from_env(env: dict[str, str] | None = None) -> PlannerConfig:
         raise BadRequestError(f"planner settings ({names}): {error.message}") from None
 
 
-def field_of(message: FeatureField, name: str) -> Field:
+def field_of(message: messages.FeatureField, name: str) -> FeatureField:
     """Wire field -> the optimiser's field (typed bad_request if inconsistent)."""
     try:
-        return Field(
+        return FeatureField(
             points=message.points_world,
             normals=message.normals_world,
             scalars=message.scalars,
@@ -106,10 +106,10 @@ def field_of(message: FeatureField, name: str) -> Field:
         raise BadRequestError(f"{name}: {error.message}") from None
 
 
-def cloud_field(points: np.ndarray, normals: np.ndarray | None) -> Field:
+def cloud_field(points: np.ndarray, normals: np.ndarray | None) -> FeatureField:
     """A featureless field (the sampler needs geometry only)."""
     n = len(points)
-    return Field(
+    return FeatureField(
         points=points,
         normals=normals,
         scalars=np.zeros(n, np.float32),

@@ -64,7 +64,7 @@ class FeatureConfig:
 
 
 @dataclass(frozen=True, eq=False)
-class Field:
+class FeatureField:
     """A distilled object cloud, in the world frame.
 
     points: (N, 3) float32 world; normals: (N, 3) float32 unit outward, or None;
@@ -162,7 +162,7 @@ class FieldReader:
 
     def __init__(
         self,
-        field: Field,
+        field: FeatureField,
         config: FeatureConfig = FeatureConfig(),
         dtype: torch.dtype = torch.float32,
     ):
@@ -319,7 +319,7 @@ def _query_tensor(points_world: np.ndarray) -> torch.Tensor:
 
 
 def hand_point_scalars(
-    field: Field, points_world: np.ndarray, config: FeatureConfig = FeatureConfig()
+    field: FeatureField, points_world: np.ndarray, config: FeatureConfig = FeatureConfig()
 ) -> np.ndarray:
     """Rank-one path: query points (..., M, 3) world -> weighted scalars (..., M) float32."""
     points_world = np.asarray(points_world)
@@ -329,7 +329,7 @@ def hand_point_scalars(
 
 
 def hand_point_features(
-    field: Field, points_world: np.ndarray, config: FeatureConfig = FeatureConfig()
+    field: FeatureField, points_world: np.ndarray, config: FeatureConfig = FeatureConfig()
 ) -> np.ndarray:
     """D-dimensional path: query points (..., M, 3) world -> features (..., M, D) float32."""
     points_world = np.asarray(points_world)
@@ -360,7 +360,7 @@ def grasp_points_world(
 
 
 def mean_grasp_feature(
-    field: Field,
+    field: FeatureField,
     T_world_palm: np.ndarray,
     joints: np.ndarray,
     config: FeatureConfig = FeatureConfig(),

@@ -8,7 +8,7 @@ import torch
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.grasping.features import (
     FeatureConfig,
-    Field,
+    FeatureField,
     FieldReader,
     background_weight,
     grasp_points_world,
@@ -22,12 +22,12 @@ from lensdff.shared.grasping.features import (
 D = 16
 
 
-def rank_one_field(count: int = 400, seed: int = 0) -> Field:
+def rank_one_field(count: int = 400, seed: int = 0) -> FeatureField:
     rng = np.random.default_rng(seed)
     points = rng.uniform(-0.05, 0.05, (count, 3)).astype(np.float32)
     direction = rng.normal(size=D).astype(np.float32)
     scalars = (0.5 + 4.0 * points[:, 2]).astype(np.float32)  # height-based
-    return Field(points, scalars=scalars, direction=direction)
+    return FeatureField(points, scalars=scalars, direction=direction)
 
 
 def queries(count: int = 50, seed: int = 1) -> np.ndarray:
@@ -62,7 +62,7 @@ def test_neighbours_are_the_nearest_points() -> None:
 
 def test_rank_one_path_equals_the_dense_path_on_rank_one_data() -> None:
     field = rank_one_field()
-    dense = Field(field.points, features=field.dense_features())
+    dense = FeatureField(field.points, features=field.dense_features())
     for config in (FeatureConfig(), FeatureConfig(background_distance_m=None, k=3)):
         scalars = hand_point_scalars(field, queries(), config)
         features = hand_point_features(dense, queries(), config)
@@ -92,7 +92,7 @@ def test_fused_scalar_gradient_matches_autograd() -> None:
 
 
 def test_features_fade_away_from_the_cloud_with_a_background() -> None:
-    field = Field(np.zeros((1, 3)), scalars=np.ones(1), direction=np.ones(D))
+    field = FeatureField(np.zeros((1, 3)), scalars=np.ones(1), direction=np.ones(D))
     near, far = np.array([[[0.0, 0.0, 0.005]]]), np.array([[[0.0, 0.0, 0.2]]])
     assert hand_point_scalars(field, near)[0, 0] > 0.7
     assert hand_point_scalars(field, far)[0, 0] < 0.1
@@ -138,4 +138,4 @@ def test_mean_grasp_feature_reads_along_the_direction() -> None:
 )
 def test_malformed_fields_are_bad_requests(kwargs, match) -> None:
     with pytest.raises(BadRequestError, match=match):
-        Field(**kwargs)
+        FeatureField(**kwargs)

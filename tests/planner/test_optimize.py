@@ -33,7 +33,7 @@ from lensdff.planner.optimize import (
 from lensdff.planner.sampler import SampledGrasps, sample_grasps
 from lensdff.planner.service import planner_config_from_env
 from lensdff.shared.errors import BadRequestError
-from lensdff.shared.grasping.features import FeatureConfig, Field
+from lensdff.shared.grasping.features import FeatureConfig, FeatureField
 from lensdff.shared.hand import primitive_mapping
 from lensdff.shared.hand.params import JOINT_LOWER_RAD, JOINT_UPPER_RAD
 from lensdff.shared.hand.primitives import command_from_joints_np, joints_from_command_np
@@ -45,12 +45,12 @@ D = 32
 FAST = PlannerConfig(iterations=60, n_init=4)
 
 
-def height_field(points: np.ndarray, normals: np.ndarray, seed: int = 0) -> Field:
+def height_field(points: np.ndarray, normals: np.ndarray, seed: int = 0) -> FeatureField:
     """A rank-one field whose scalar grows with height (synthetic, no perception model)."""
     direction = np.random.default_rng(seed).normal(size=D).astype(np.float32)
     direction /= np.linalg.norm(direction)
     scalars = (0.2 + 8.0 * (points[:, 2] - points[:, 2].min())).astype(np.float32)
-    return Field(points, normals, scalars=scalars, direction=direction)
+    return FeatureField(points, normals, scalars=scalars, direction=direction)
 
 
 def wrap_demo(centre: np.ndarray) -> DemoGrasp:
@@ -92,7 +92,7 @@ def perturbed(demo: DemoGrasp, count: int, seed: int) -> SampledGrasps:
 
 
 @pytest.fixture(scope="module")
-def can() -> tuple[Field, DemoGrasp]:
+def can() -> tuple[FeatureField, DemoGrasp]:
     points, normals = can_cloud(3000)
     return height_field(points, normals), wrap_demo(np.array([0.0, 0.0, 0.05]))
 
@@ -242,7 +242,7 @@ def test_gradients_reach_every_reduced_grasp_parameter(can) -> None:
 
 def test_dense_features_path_agrees_with_the_rank_one_path(can) -> None:
     field, demo = can
-    dense = Field(field.points, field.normals, features=field.dense_features())
+    dense = FeatureField(field.points, field.normals, features=field.dense_features())
     initial = perturbed(demo, 3, seed=4)
     config = dataclasses.replace(FAST, iterations=20)
     rank_one = optimize(field, demo, field, "cylindrical", config, initial=initial)
@@ -441,7 +441,7 @@ def test_sampler_baseline_returns_unoptimised_grasps(can) -> None:
 
 def test_bad_input_is_a_bad_request(can) -> None:
     field, demo = can
-    other = Field(field.points, scalars=field.scalars, direction=np.ones(D + 1))
+    other = FeatureField(field.points, scalars=field.scalars, direction=np.ones(D + 1))
     with pytest.raises(BadRequestError, match="D=32"):
         optimize(field, demo, other, "cylindrical", FAST)
     with pytest.raises(BadRequestError, match="unknown grasp primitive"):
@@ -449,7 +449,9 @@ def test_bad_input_is_a_bad_request(can) -> None:
     with pytest.raises(BadRequestError, match="pinch"):
         optimize(field, demo, field, "pinch", FAST)
     with pytest.raises(BadRequestError, match="empty"):
-        optimize(field, demo, Field(np.zeros((0, 3)), features=np.zeros((0, D))), "cylindrical")
+        optimize(
+            field, demo, FeatureField(np.zeros((0, 3)), features=np.zeros((0, D))), "cylindrical"
+        )
     with pytest.raises(BadRequestError, match="joints"):
         DemoGrasp(np.eye(4), np.zeros(14), "cylindrical")
     with pytest.raises(BadRequestError):
