@@ -77,7 +77,7 @@ def collect_fields(
     view = views.observations[outcome.view_index]
     perceived = client.request(
         "perception",
-        "observe",
+        "perceive",
         PerceiveRequest(observation=view, prompt=outcome.prompt, voxel_m=CLOUD_VOXEL_M),
         timeout_s=timeout_s,
     )

@@ -111,7 +111,7 @@ def perceive_each(
         try:
             reply = client.request(
                 "perception",
-                "observe",
+                "perceive",
                 PerceiveRequest(observation=view, prompt=prompt, voxel_m=voxel_m),
                 timeout_s=timeout_s,
             )

@@ -117,7 +117,7 @@ SERVICE_VERBS["perception"] = (
         max_payload_bytes=256 * KiB,
     ),
     VerbContract(
-        "observe",
+        "perceive",
         PerceiveRequest,
         PerceiveReply,
         "one RGB-D view + prompt -> the object's points, normals, colours, features, mask",

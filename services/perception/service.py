@@ -117,7 +117,7 @@ class PerceptionService(Service):
             time.perf_counter() - started,
         )
         self.serve("embed_text", self.embed_text)
-        self.serve("observe", self.observe)
+        self.serve("perceive", self.observe)
 
     @classmethod
     def from_args(cls, settings: RuntimeSettings, args: argparse.Namespace) -> PerceptionService:

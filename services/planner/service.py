@@ -275,7 +275,7 @@ class PlannerService(Service):
         try:
             reply = self._call(
                 "perception",
-                "observe",
+                "perceive",
                 PerceiveRequest(
                     observation=request.observations[index],
                     prompt=request.prompt,

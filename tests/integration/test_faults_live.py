@@ -167,7 +167,7 @@ def assert_own_verb_serves(client: Client, service: str) -> None:
         (view,) = observe(scene, test_views(scene, "soup can")[:1])
         seen = client.request(
             "perception",
-            "observe",
+            "perceive",
             m.PerceiveRequest(observation=view, prompt="the soup can"),
             timeout_s=60,
         )

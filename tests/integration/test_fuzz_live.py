@@ -645,7 +645,7 @@ def live(fuzz_client: Client) -> Live:
         try:
             perceived = fuzz_client.request(
                 "perception",
-                "observe",
+                "perceive",
                 m.PerceiveRequest(observation=view, prompt=LIVE_PROMPTS[0], voxel_m=0.003),
                 timeout_s=60,
             )

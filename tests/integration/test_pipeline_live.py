@@ -49,7 +49,7 @@ def test_observe_finds_the_prompted_object(client: Client) -> None:
     (view, *_) = _views(client, scene, "soup can")
     reply = client.request(
         "perception",
-        "observe",
+        "perceive",
         m.PerceiveRequest(observation=view, prompt="the soup can"),
         timeout_s=60,
     )
@@ -67,11 +67,11 @@ def test_perception_bad_input_is_typed_and_it_keeps_serving(client: Client) -> N
     scene = scene_of(client, 2000, TEST_OBJECTS)
     (view, *_) = _views(client, scene, "soup can")
     with pytest.raises(BadRequestError, match="prompt is empty"):
-        client.request("perception", "observe", m.PerceiveRequest(observation=view, prompt="  "))
+        client.request("perception", "perceive", m.PerceiveRequest(observation=view, prompt="  "))
     blank = view.model_copy(update={"depth_m": np.zeros_like(view.depth_m)})
     with pytest.raises(BadRequestError, match="depth"):
         client.request(
-            "perception", "observe", m.PerceiveRequest(observation=blank, prompt="a can")
+            "perception", "perceive", m.PerceiveRequest(observation=blank, prompt="a can")
         )
     assert isinstance(client.request("perception", "health"), m.Health)
 

@@ -47,7 +47,7 @@ def _planner(cloud_sizes: list[int]) -> tuple[PlannerService, list[int]]:
     asked: list[int] = []
 
     def call(service: str, verb: str, message: PerceiveRequest) -> PerceiveReply:
-        assert (service, verb) == ("perception", "observe")
+        assert (service, verb) == ("perception", "perceive")
         index = int(message.observation.stamp_s)
         asked.append(index)
         return _reply(cloud_sizes[index])
