@@ -53,7 +53,7 @@ services:
       <<: *build
       target: perception
     healthcheck:
-      test: ["CMD", "lensdff", "health", "perception", "--timeout-s", "3"]
+      test: ["CMD", "lensdff-health", "perception", "--timeout-s", "3"]
       interval: 15s
       timeout: 10s
       retries: 3
@@ -85,7 +85,7 @@ services:
               count: 1
               capabilities: [gpu]
     healthcheck:
-      test: ["CMD", "lensdff", "health", "perception", "--timeout-s", "3"]
+      test: ["CMD", "lensdff-health", "perception", "--timeout-s", "3"]
       interval: 15s
       timeout: 10s
       retries: 3
@@ -100,7 +100,7 @@ services:
     volumes:
       - demo-store:/data  # LENSDFF_HOME in the image: the demo store survives restarts
     healthcheck:
-      test: ["CMD", "lensdff", "health", "distill", "--timeout-s", "3"]
+      test: ["CMD", "lensdff-health", "distill", "--timeout-s", "3"]
       interval: 15s
       timeout: 10s
       retries: 3
@@ -113,7 +113,7 @@ services:
       <<: *build
       target: planner
     healthcheck:
-      test: ["CMD", "lensdff", "health", "planner", "--timeout-s", "3"]
+      test: ["CMD", "lensdff-health", "planner", "--timeout-s", "3"]
       interval: 15s
       timeout: 10s
       retries: 3
@@ -129,7 +129,7 @@ services:
       <<: *environment
       LENSDFF_EVAL_WORKERS: ${LENSDFF_EVAL_WORKERS:-2}  # PyBullet trial processes
     healthcheck:
-      test: ["CMD", "lensdff", "health", "evaluator", "--timeout-s", "3"]
+      test: ["CMD", "lensdff-health", "evaluator", "--timeout-s", "3"]
       interval: 15s
       timeout: 10s
       retries: 3

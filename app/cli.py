@@ -6,6 +6,7 @@ import argparse
 import json
 import signal
 import statistics
+import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -22,8 +23,9 @@ from lensdff.shared.config import (
     runtime_settings,
 )
 from lensdff.shared.errors import LensdffError
+from lensdff.shared.health import add_health_arguments, health
 from lensdff.shared.keys import SERVICES
-from lensdff.shared.messages import Health, PingReply, PingRequest, message_types, part_types
+from lensdff.shared.messages import PingReply, PingRequest, message_types, part_types
 from lensdff.shared.runtime import configure_logging
 
 
@@ -53,12 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
     for sub in stack_commands.choices.values():
         sub.add_argument("--run-dir", type=Path, default=None, help="default ~/.lensdff/stack")
 
-    health = commands.add_parser(
+    health_parser = commands.add_parser(
         "health", parents=[runtime], help="each service's health and round-trip time"
     )
-    health.add_argument("services", nargs="*", default=list(SERVICES))
-    health.add_argument("--timeout-s", type=float, default=3.0)
-    health.add_argument("--json", action="store_true", help="print the replies as JSON")
+    add_health_arguments(health_parser)
 
     ping = commands.add_parser(
         "ping", parents=[runtime], help="round trips of a payload to one service"
@@ -105,20 +105,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Offline tools that belong to a service (they use its internals, not its verbs): the command
+# line runs them as a process of their own, `python -m <module>`, with the same flags.
+OFFLINE_TOOLS = {
+    "train-vision": "lensdff.perception.training",
+    "render-grasp": "lensdff.evaluator.render",
+}
+
+
+def run_offline_tool(module: str, argv: Sequence[str]) -> int:
+    """Run a service's offline tool as a child process; its exit status is ours."""
+    return subprocess.run([sys.executable, "-m", module, *argv], check=False).returncode
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["router"]:
         from lensdff.app.router import main as router_main
 
         return router_main(argv[1:])
-    if argv[:1] == ["train-vision"]:
-        from lensdff.perception.training import train_vision_main
-
-        return train_vision_main(argv[1:])
-    if argv[:1] == ["render-grasp"]:
-        from lensdff.evaluator.render import render_grasp_main
-
-        return render_grasp_main(argv[1:])
+    if argv[:1] and argv[0] in OFFLINE_TOOLS:
+        return run_offline_tool(OFFLINE_TOOLS[argv[0]], argv[1:])
     args = build_parser().parse_args(argv)
     configure_logging("WARNING", "lensdff")
     # SIGTERM (a `timeout`, a CI or job-runner kill) unwinds like Ctrl-C, so a local stack
@@ -128,7 +135,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "stack":
             return _stack(args)
         if args.command == "health":
-            return _health(args)
+            return health(args)
         if args.command == "ping":
             return _ping(args)
         if args.command == "schema":
@@ -207,41 +214,6 @@ def _print_status(stack: LocalStack) -> int:
             f"{process.log_path}"
         )
     return 0 if all_alive and stack.processes else 1
-
-
-def _health(args: argparse.Namespace) -> int:
-    settings = runtime_settings(args, connect_timeout_s=5.0)
-    replies: dict[str, dict[str, object]] = {}
-    missing = 0
-    with Client.connect(settings) as client:
-        if not args.json:
-            print(
-                f"{'service':<11} {'status':<8} {'rtt ms':>7} {'uptime s':>9} "
-                f"{'queue':>7}  version  backends"
-            )
-        for service in args.services:
-            started = time.perf_counter()
-            try:
-                reply = client.request(service, "health", timeout_s=args.timeout_s)
-            except LensdffError as error:
-                missing += 1
-                replies[service] = {"error": error.code, "message": error.message}
-                if not args.json:
-                    print(f"{service:<11} {'MISSING':<8} {'-':>7} {'-':>9} {'-':>7}  {error}")
-                continue
-            rtt_ms = (time.perf_counter() - started) * 1000
-            assert isinstance(reply, Health)
-            replies[service] = {**reply.model_dump(mode="json"), "rtt_ms": rtt_ms}
-            if not args.json:
-                backends = ", ".join(f"{k}={v}" for k, v in reply.backends.items()) or "-"
-                queue = f"{reply.queue_depth}/{reply.queue_capacity}"
-                print(
-                    f"{service:<11} {reply.status:<8} {rtt_ms:>7.2f} {reply.uptime_s:>9.1f} "
-                    f"{queue:>7}  {reply.version:<8} {backends}"
-                )
-    if args.json:
-        print(json.dumps(replies, indent=2))
-    return 1 if missing else 0
 
 
 def _ping(args: argparse.Namespace) -> int:

@@ -37,16 +37,12 @@ sys.exit(0 if ok else f'TORCH_VARIANT={want} but the index served torch {torch._
 
 COPY pyproject.toml README.md ./
 COPY scripts/constraints.txt ./scripts/constraints.txt
-RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt \
+COPY docker/requirements.py ./docker/requirements.py
+# The dependencies every service shares (pyproject's `dependencies`), at the pinned versions.
+RUN python docker/requirements.py > /tmp/requirements.txt \
     && pip install --no-cache-dir -c scripts/constraints.txt -r /tmp/requirements.txt \
     && rm /tmp/requirements.txt
 
-COPY shared ./shared
-COPY app ./app
-COPY services ./services
-RUN pip install --no-cache-dir --no-deps . && rm -rf /app/build
-
-USER lensdff
 # LENSDFF_HOME is the state directory; compose mounts the demo store's named volume there.
 ENV LENSDFF_ZENOH_MODE=client \
     LENSDFF_ZENOH_CONNECT=tcp/zenoh:7447 \
@@ -55,24 +51,61 @@ ENV LENSDFF_ZENOH_MODE=client \
     HF_HUB_OFFLINE=1 \
     TRANSFORMERS_OFFLINE=1
 
-# Each health check asks the service's own `health` verb over Zenoh: the CLI waits up to
-# 5 s for the router, then 3 s for the reply; exit 1 when the service does not answer.
+# Each health check asks the service's own `health` verb over Zenoh (`lensdff-health`, which
+# needs only the shared layer): it waits up to 5 s for the router, then 3 s for the reply;
+# exit 1 when the service does not answer.
 FROM base AS perception
+# Only this service's extra (pyproject's optional-dependencies), then the source.
+RUN python docker/requirements.py perception > /tmp/requirements.txt \
+    && pip install --no-cache-dir -c scripts/constraints.txt -r /tmp/requirements.txt \
+    && rm /tmp/requirements.txt
+COPY shared ./shared
+COPY app ./app
+COPY services ./services
+RUN pip install --no-cache-dir --no-deps . && rm -rf /app/build
+USER lensdff
 HEALTHCHECK --interval=15s --timeout=10s --start-period=120s --retries=3 \
-    CMD ["lensdff", "health", "perception", "--timeout-s", "3"]
+    CMD ["lensdff-health", "perception", "--timeout-s", "3"]
 ENTRYPOINT ["lensdff-perception"]
 
 FROM base AS distill
+# Only this service's extra (pyproject's optional-dependencies), then the source.
+RUN python docker/requirements.py distill > /tmp/requirements.txt \
+    && pip install --no-cache-dir -c scripts/constraints.txt -r /tmp/requirements.txt \
+    && rm /tmp/requirements.txt
+COPY shared ./shared
+COPY app ./app
+COPY services ./services
+RUN pip install --no-cache-dir --no-deps . && rm -rf /app/build
+USER lensdff
 HEALTHCHECK --interval=15s --timeout=10s --start-period=60s --retries=3 \
-    CMD ["lensdff", "health", "distill", "--timeout-s", "3"]
+    CMD ["lensdff-health", "distill", "--timeout-s", "3"]
 ENTRYPOINT ["lensdff-distill"]
 
 FROM base AS planner
+# Only this service's extra (pyproject's optional-dependencies), then the source.
+RUN python docker/requirements.py planner > /tmp/requirements.txt \
+    && pip install --no-cache-dir -c scripts/constraints.txt -r /tmp/requirements.txt \
+    && rm /tmp/requirements.txt
+COPY shared ./shared
+COPY app ./app
+COPY services ./services
+RUN pip install --no-cache-dir --no-deps . && rm -rf /app/build
+USER lensdff
 HEALTHCHECK --interval=15s --timeout=10s --start-period=60s --retries=3 \
-    CMD ["lensdff", "health", "planner", "--timeout-s", "3"]
+    CMD ["lensdff-health", "planner", "--timeout-s", "3"]
 ENTRYPOINT ["lensdff-planner"]
 
 FROM base AS evaluator
+# Only this service's extra (pyproject's optional-dependencies), then the source.
+RUN python docker/requirements.py evaluator > /tmp/requirements.txt \
+    && pip install --no-cache-dir -c scripts/constraints.txt -r /tmp/requirements.txt \
+    && rm /tmp/requirements.txt
+COPY shared ./shared
+COPY app ./app
+COPY services ./services
+RUN pip install --no-cache-dir --no-deps . && rm -rf /app/build
+USER lensdff
 HEALTHCHECK --interval=15s --timeout=10s --start-period=60s --retries=3 \
-    CMD ["lensdff", "health", "evaluator", "--timeout-s", "3"]
+    CMD ["lensdff-health", "evaluator", "--timeout-s", "3"]
 ENTRYPOINT ["lensdff-evaluator"]

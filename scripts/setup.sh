@@ -52,7 +52,7 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     # torch first and pinned, so no dependency can pull a different (CUDA) build.
     pip_quiet "torch==2.13.0"
     # The versions the documented figures were measured with (scripts/constraints.txt).
-    pip_quiet -c "$repo_root/scripts/constraints.txt" -e "$repo_root[dev]"
+    pip_quiet -c "$repo_root/scripts/constraints.txt" -e "$repo_root[all,dev]"
     echo "$want" > "$stamp"
 fi
 

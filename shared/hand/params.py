@@ -3,7 +3,7 @@
 Everything else in `lensdff.shared.hand` (the URDF, PyBullet, the PyTorch kinematics, the
 surface points, the primitives) is derived from `HAND`; nothing copies a number from here.
 
-Source of the numbers: the public DLR/HIT Hand II facts in design.md section 4. Where the
+Source of the numbers: the public DLR/HIT Hand II facts (docs/method.md, "The hand"). Where the
 public facts are silent (finger radius, how the mass splits over the links, the thumb's
 mounting rotation, joint speed) the value is chosen here and says so.
 

@@ -30,8 +30,9 @@ from lensdff.distill.service import DistillSettings
 from lensdff.evaluator.config import EvaluatorConfig
 from lensdff.perception.config import PerceptionConfig
 from lensdff.planner.service import planner_config_from_env
-from lensdff.shared.config import ENV, lensdff_home, runtime_settings
+from lensdff.shared.config import ENV, RuntimeEnv, lensdff_home
 from lensdff.shared.keys import SERVICES
+from lensdff.shared.settings import Settings
 from lensdff.shared.sim.config import CACHE_ENV, CATALOGUES_ENV
 
 REPO = Path(__file__).resolve().parents[2]
@@ -233,7 +234,7 @@ def service_environment(
 # serving limits, and LENSDFF_HOME, the state directory of the services and of the
 # `lensdff` command line, which every container runs as its health check), and each
 # service's own.
-RUNTIME_SETTINGS: tuple[Callable[..., Any], ...] = (runtime_settings, lensdff_home)
+RUNTIME_SETTINGS: tuple[Callable[..., Any], ...] = (RuntimeEnv, lensdff_home)
 SERVICE_SETTINGS: dict[str, Callable[..., Any]] = {
     "perception": PerceptionConfig.from_env,  # services/perception/config.py
     "distill": DistillSettings.from_env,  # services/distill/service.py
@@ -270,6 +271,9 @@ def variables_read_by(settings: Callable[..., Any]) -> set[str]:
     in an empty environment that, set alone, changes the settings built or is refused.
     A name looked up and then ignored does not count (the evaluator's
     LENSDFF_EVAL_BUCKETS_S, the planner's LENSDFF_PLANNER_<FIELD> of a nested config)."""
+    if isinstance(settings, type) and issubclass(settings, Settings):
+        # A settings class names its variables: one per field (lensdff.shared.settings).
+        return {settings.variable(name) for name in settings.model_fields}
     looked_up = _RecordingEnv()
     default = settings(env=looked_up)
     read = set()
@@ -386,7 +390,7 @@ def test_health_checks_ask_the_service_itself(
         target = service["build"]["target"]
         assert target in SERVICES, name
         command = service["healthcheck"]["test"][1:]
-        assert command[:3] == ["lensdff", "health", target], name
+        assert command[:2] == ["lensdff-health", target], name
         assert stage_healthcheck(stage_chain(stages, target)) == command, name
 
 
@@ -506,17 +510,39 @@ def test_images_are_slim_non_root_and_health_checked(stages: dict[str, Stage]) -
 
 
 def test_dependencies_are_installed_before_the_source_is_copied(stages: dict[str, Stage]) -> None:
-    steps = stages["base"].instructions
-    order = [f"{i} {rest}" for i, rest in steps]
+    for target in SERVICES:
+        order = [
+            f"{i} {rest}" for stage in stage_chain(stages, target) for i, rest in stage.instructions
+        ]
 
-    def first(pattern: str) -> int:
-        return next(n for n, step in enumerate(order) if re.search(pattern, step))
+        def first(pattern: str, order: list[str] = order) -> int:
+            return next(n for n, step in enumerate(order) if re.search(pattern, step))
 
-    assert first(r"^RUN .*torch==2\.13\.0") < first(r"^RUN .*pip install .*-r ")
-    assert first(r"^COPY pyproject\.toml") < first(r"^RUN .*pip install .*-r ")
-    assert first(r"^RUN .*pip install .*-r ") < first(r"^COPY (shared|services)")
-    assert first(r"^COPY (shared|services)") < first(r"^RUN .*pip install .*--no-deps \.")
-    assert not any(re.match(r"^COPY \. ", step) for step in order), "the whole tree busts the cache"
+        shared = first(r"^RUN .*requirements\.py > ")
+        own = first(rf"^RUN .*requirements\.py {target} > ")
+        assert first(r"^RUN .*torch==2\.13\.0") < shared, target
+        assert first(r"^COPY pyproject\.toml") < shared < own, target
+        assert (
+            own < first(r"^COPY (shared|services)") < first(r"^RUN .*pip install .*--no-deps \.")
+        ), target
+        assert not any(re.match(r"^COPY \. ", step) for step in order), (
+            "the whole tree busts the cache"
+        )
+
+
+def test_each_image_installs_only_its_own_extra(stages: dict[str, Stage]) -> None:
+    extras = tomllib.loads((REPO / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"
+    ]
+    for target in SERVICES:
+        assert target in extras, f"pyproject.toml has no extra for {target}"
+        installed = [
+            re.search(r"requirements\.py ?([a-z]*) >", rest)
+            for stage in stage_chain(stages, target)
+            for i, rest in stage.instructions
+            if i == "RUN"
+        ]
+        assert sorted(m.group(1) for m in installed if m) == sorted(["", target]), target
 
 
 def test_the_torch_build_is_chosen_by_a_build_argument(stages: dict[str, Stage]) -> None:

@@ -1,4 +1,5 @@
-"""The parameter table, the joint coupling and the generated URDF agree with design.md sec. 4."""
+"""The parameter table, the joint coupling and the generated URDF agree with the hand facts
+(docs/method.md, "The hand")."""
 
 from __future__ import annotations
 
