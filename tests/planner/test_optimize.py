@@ -11,27 +11,29 @@ import torch
 import trimesh
 from lensdff.evaluator.config import TrialProtocol
 from lensdff.evaluator.trials import WorldCache, run_trial
+from lensdff.planner.config import PlannerConfig
+from lensdff.planner.energy import DenseNeighbours, dense_energy
+from lensdff.planner.grasp import plan_grasps, sample_only
+from lensdff.planner.hand_points import (
+    HandPoints,
+    closing_direction,
+    opened_preshape,
+    pushed_target,
+)
 from lensdff.planner.optimize import (
     DemoGrasp,
-    DenseNeighbours,
-    HandPoints,
     PlannedGrasp,
-    PlannerConfig,
-    _Problem,
+    energy_terms,
+    optimize,
+    prepare,
+)
+from lensdff.planner.ranking import (
     approach_ranked,
     approach_rise,
     clearance_ranked,
-    closing_direction,
-    dense_energy,
-    opened_preshape,
-    optimize,
-    plan_grasps,
     preshape_depth_below,
-    pushed_target,
-    sample_only,
 )
 from lensdff.planner.sampler import SampledGrasps, sample_grasps
-from lensdff.planner.service import planner_config_from_env
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.grasping.features import FeatureConfig, FeatureField
 from lensdff.shared.hand import primitive_mapping
@@ -231,11 +233,11 @@ def test_optimiser_moves_a_perturbed_grasp_back_toward_the_demo(can) -> None:
 
 def test_gradients_reach_every_reduced_grasp_parameter(can) -> None:
     field, demo = can
-    problem = _Problem(
+    objective, state = prepare(
         field, demo, field, "cylindrical", perturbed(demo, 3, 3), FAST, 0.0, can_cloud(200)[0]
     )
-    problem.energies(refresh=True)["energy"].sum().backward()
-    for parameter in problem.parameters():
+    energy_terms(objective, state, refresh=True)["energy"].sum().backward()
+    for parameter in state.parameters():
         assert parameter.grad is not None and torch.all(torch.isfinite(parameter.grad))
         assert parameter.grad.abs().sum() > 0
 
@@ -498,26 +500,3 @@ def test_optimised_grasps_hold_a_simulated_can() -> None:
     held_s = [result.held_s for result in held]
     print("held_s by rank:", [round(value, 2) for value in held_s])
     assert max(held_s) >= TrialProtocol().hold_duration_s
-
-
-def test_planner_settings_come_from_the_environment_with_errors_naming_the_variable() -> None:
-    config = planner_config_from_env(
-        {
-            "LENSDFF_PLANNER_ITERATIONS": "50",
-            "LENSDFF_PLANNER_PRESHAPE_OPEN_PRIMITIVES": " pinch, tripod ,",
-            "LENSDFF_PLANNER_PRESHAPE_OPEN_RAD": "inf",
-            "LENSDFF_PLANNER_INITIAL_PER_GRASP": "1",
-            "LENSDFF_PLANNER_MAX_APPROACH_RISE": "inf",
-        }
-    )
-    assert config.max_approach_rise == np.inf and PlannerConfig().max_approach_rise == 0.15
-    assert config.iterations == 50
-    assert config.initial_per_grasp == 1 and PlannerConfig().initial_per_grasp == 16
-    assert config.preshape_open_primitives == ("pinch", "tripod")
-    assert config.preshape_open_rad_of("pinch") == np.inf
-    none = planner_config_from_env({"LENSDFF_PLANNER_PRESHAPE_OPEN_PRIMITIVES": ""})
-    assert none.preshape_open_primitives == ()
-    with pytest.raises(BadRequestError, match="LENSDFF_PLANNER_ITERATIONS: expected an integer"):
-        planner_config_from_env({"LENSDFF_PLANNER_ITERATIONS": "many"})
-    with pytest.raises(BadRequestError, match="LENSDFF_PLANNER_PRESHAPE_OPEN_PRIMITIVES.*'fist'"):
-        planner_config_from_env({"LENSDFF_PLANNER_PRESHAPE_OPEN_PRIMITIVES": "tripod,fist"})

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from lensdff.planner.optimize import PlannerConfig
-from lensdff.planner.service import PlannerService
+from lensdff.planner.config import PlannerConfig
+from lensdff.planner.grasp import Call, first_view, other_views
 from lensdff.shared.errors import NotFoundError
 from lensdff.shared.messages import (
     GraspRequest,
@@ -39,11 +39,9 @@ def _reply(n_points: int) -> PerceiveReply:
     )
 
 
-def _planner(cloud_sizes: list[int]) -> tuple[PlannerService, list[int]]:
-    """A planner whose perception finds clouds of `cloud_sizes` points, view by view
-    (no Zenoh session: only the perception steps are exercised)."""
-    planner = object.__new__(PlannerService)
-    planner.config = PlannerConfig()
+def _perception(cloud_sizes: list[int]) -> tuple[Call, list[int]]:
+    """A perception that finds clouds of `cloud_sizes` points, view by view (no Zenoh
+    session: only the perception steps are exercised), and the views it was asked about."""
     asked: list[int] = []
 
     def call(service: str, verb: str, message: PerceiveRequest) -> PerceiveReply:
@@ -52,8 +50,7 @@ def _planner(cloud_sizes: list[int]) -> tuple[PlannerService, list[int]]:
         asked.append(index)
         return _reply(cloud_sizes[index])
 
-    planner._call = call  # type: ignore[method-assign]
-    return planner, asked
+    return call, asked  # type: ignore[return-value]
 
 
 def _request(n_views: int) -> GraspRequest:
@@ -72,8 +69,8 @@ def _request(n_views: int) -> GraspRequest:
 
 def test_a_view_with_too_few_object_points_is_skipped_for_the_next() -> None:
     needed = PlannerConfig().sampler.min_points
-    planner, asked = _planner([needed - 1, needed + 50])
-    reply, index, skipped = planner._perceive(_request(2), {})
+    call, asked = _perception([needed - 1, needed + 50])
+    reply, index, skipped = first_view(_request(2), call, needed, {})
     assert index == 1 and asked == [0, 1] and len(reply.cloud.points_world) == needed + 50
     assert skipped == [
         f"view 0: the object's cloud has {needed - 1} points, fewer than the {needed} "
@@ -83,9 +80,9 @@ def test_a_view_with_too_few_object_points_is_skipped_for_the_next() -> None:
 
 def test_too_few_object_points_in_every_view_is_not_found_naming_each() -> None:
     needed = PlannerConfig().sampler.min_points
-    planner, _ = _planner([1, 5])
+    call, _ = _perception([1, 5])
     with pytest.raises(NotFoundError, match="none of the 2 views") as raised:
-        planner._perceive(_request(2), {})
+        first_view(_request(2), call, needed, {})
     views = raised.value.details["views"]
     assert [v.split(":")[0] for v in views] == ["view 0", "view 1"]
     assert all(f"fewer than the {needed}" in v for v in views)
@@ -93,8 +90,8 @@ def test_too_few_object_points_in_every_view_is_not_found_naming_each() -> None:
 
 def test_fused_views_leave_out_a_view_with_too_few_points() -> None:
     needed = PlannerConfig().sampler.min_points
-    planner, _ = _planner([needed, 3, needed + 10])
+    call, _ = _perception([needed, 3, needed + 10])
     skipped: list[str] = []
-    clouds = planner._perceive_rest(_request(3), 0, skipped)
+    clouds = other_views(_request(3), 0, skipped, call, needed)
     assert [len(c.points_world) for c in clouds] == [needed + 10]
     assert skipped and skipped[0].startswith("view 1:")
