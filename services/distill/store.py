@@ -25,6 +25,11 @@ read-only (immutable) so list/get keep working.
 
 Export files are SQLite databases with the same schema (journal mode DELETE, a single
 self-contained file); `import_` validates every row and array before writing any.
+
+Tuned thresholds: `<data_dir>/tau.json` (`TAU_FILE`), a JSON object of backend -> Eq. 2
+tau (`lensdff tune tau` sets one through distill's `tau` verb), written like the export
+files: a temporary file next to it, synced, renamed into place. `TauTable` reads it for
+the service, again whenever the file changes.
 """
 
 from __future__ import annotations
@@ -45,9 +50,10 @@ from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 import numpy as np
-from lensdff.distill.domain import Cloud
+from lensdff.distill.views import Cloud
 from lensdff.shared.errors import BadRequestError, NotFoundError, UnavailableError
 from lensdff.shared.messages import (
     MAX_VALIDATION_GRASPS,
@@ -125,6 +131,23 @@ class DemoRecord:
     demo_id: str | None = None
     created_s: float | None = None
     schema_version: int = SCHEMA_VERSION
+
+    @classmethod
+    def of_cloud(cls, cloud: Cloud, **fields: Any) -> DemoRecord:
+        """A new record of a fused demo cloud (its points, normals, colours, features and
+        view index) and the other `fields`, every array cast to its `ARRAY_SPECS` dtype."""
+        values = {
+            "points_world": cloud.points_world,
+            "normals_world": cloud.normals_world,
+            "colors_rgb": cloud.colors_rgb,
+            "features": cloud.features,
+            "view_index": cloud.view_index,
+            **fields,
+        }
+        for name, spec in ARRAY_SPECS.items():
+            if values.get(name) is not None:
+                values[name] = np.asarray(values[name]).astype(spec.dtype)
+        return cls(**values)
 
     @property
     def feature_dim(self) -> int:
@@ -665,6 +688,15 @@ class DemoStore:
             self._check_backend(record.backend, record.feature_dim, demo_id)
         return record
 
+    def check_backend(self, backend: str, what: str) -> None:
+        """BadRequestError unless this store takes `backend`'s demos (any, without a
+        backend of its own); `what` names what `backend` made, for the message."""
+        if self.backend is not None and backend != self.backend:
+            raise BadRequestError(
+                f"{what} were made by vision-language backend {backend!r} but this distill "
+                f"service works with {self.backend!r}: their feature spaces differ"
+            )
+
     def _check_backend(self, backend: str, feature_dim: int, demo_id: str) -> None:
         if self.backend is not None and backend != self.backend:
             raise BadRequestError(
@@ -867,3 +899,87 @@ def _insert_record(conn: sqlite3.Connection, record: DemoRecord) -> None:
 assert {f.name for f in fields(DemoRecord)} == set(_INDEX_FIELDS) | set(ARRAY_SPECS) | {
     "schema_version"
 }
+
+
+# ---- tuned thresholds (tau.json) ----------------------------------------------------------
+TAU_FILE = "tau.json"  # {backend name: tau}, written by `lensdff tune tau`
+
+
+def read_tau_file(path: Path) -> dict[str, float]:
+    """Tuned thresholds; a missing file is empty, a malformed one an error naming it."""
+    if not path.exists():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+        tuned = {str(k): float(v) for k, v in data.items()}
+    except (ValueError, TypeError, AttributeError) as error:
+        raise BadRequestError(f"{path}: not a JSON object of backend -> tau ({error})") from None
+    for backend, tau in tuned.items():
+        if not -1.0 <= tau <= 1.0:
+            raise BadRequestError(f"{path}: tau for {backend!r} is {tau}, outside [-1, 1]")
+    return tuned
+
+
+def write_tau_file(path: Path, backend: str, tau: float) -> None:
+    """Set one backend's tau, atomically: `path` is either the old file or the new one."""
+    tuned = read_tau_file(path)
+    tuned[backend] = float(tau)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temp_name = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        os.fchmod(handle, 0o644)  # as a plain write would leave it, not mkstemp's 0600
+        with os.fdopen(handle, "w") as temporary:
+            temporary.write(json.dumps(tuned, indent=2, sort_keys=True))
+            temporary.flush()
+            os.fsync(temporary.fileno())
+        os.replace(temp_name, path)
+    except BaseException:
+        Path(temp_name).unlink(missing_ok=True)
+        raise
+
+
+def tau_key(backend: str) -> str:
+    """The tau table's key of a backend: CLIP backends (`clip:<weights>`) share the paper's
+    CLIP tau; the embedded one (`embedded-minilm-v1@<weights digest>`) its family's."""
+    if backend.startswith("clip:"):
+        return "clip"
+    return backend.split("@", 1)[0]
+
+
+class TauTable:
+    """The tuned thresholds of `<data_dir>/tau.json` for a running service: cached, and
+    read again whenever the file's modification time changes; one writer at a time."""
+
+    def __init__(self, data_dir: Path | str) -> None:
+        self.path = Path(data_dir) / TAU_FILE
+        self._cache: tuple[float, dict[str, float]] | None = None
+        self._lock = threading.Lock()  # one writer of tau.json at a time
+
+    def read(self) -> dict[str, float]:
+        """The file as it is now (backend key -> tau)."""
+        return read_tau_file(self.path)
+
+    def tau(self, backend: str, default: Callable[[str], float]) -> float:
+        """The Eq. 2 threshold of `backend`: the tuned one (its own name first, then its
+        `tau_key`), else `default(tau_key(backend))` (`DistillConfig.tau_for`)."""
+        tuned = self.lookup(backend)
+        return tuned if tuned is not None else default(tau_key(backend))
+
+    def lookup(self, backend: str) -> float | None:
+        """The tuned tau of `backend` (its own name first, then its `tau_key`), else None."""
+        try:
+            mtime = self.path.stat().st_mtime
+        except FileNotFoundError:
+            mtime = -1.0
+        if self._cache is None or self._cache[0] != mtime:
+            self._cache = (mtime, read_tau_file(self.path))
+        tuned = self._cache[1]
+        for key in (backend, tau_key(backend)):
+            if key in tuned:
+                return tuned[key]
+        return None
+
+    def set(self, key: str, tau: float) -> None:
+        """Store `tau` for the table key `key` (see `tau_key`), atomically."""
+        with self._lock:
+            write_tau_file(self.path, key, tau)

@@ -6,17 +6,9 @@ import math
 
 import numpy as np
 import pytest
-from lensdff.distill.domain import (
-    MINILM_BACKEND,
-    MODES,
-    Cloud,
-    DistillConfig,
-    align,
-    enhance,
-    fuse_views,
-    retrieve,
-    voxel_downsample,
-)
+from lensdff.distill.domain import MINILM_BACKEND, MODES, DistillConfig, align, enhance
+from lensdff.distill.retrieval import retrieve
+from lensdff.distill.views import Cloud, fuse_views, voxel_downsample
 from lensdff.shared.errors import BadRequestError, NotFoundError
 
 
@@ -53,7 +45,9 @@ def test_enhance_non_unit_language_and_dense_feature():
         make_cloud([[0, 0, 0]], features), language, make_cloud([[0, 0, 0]], features), language,
         "lensdff", 0.63,
     )  # fmt: skip
-    np.testing.assert_allclose(pair.demo.dense(), [[sigmoid(2.0), sigmoid(2.0)]], rtol=1e-6)
+    np.testing.assert_allclose(
+        pair.demo.dense_features(), [[sigmoid(2.0), sigmoid(2.0)]], rtol=1e-6
+    )
 
 
 def test_enhance_accepts_float16_features_and_is_stable_for_large_projections():
@@ -99,7 +93,7 @@ def test_s_at_or_above_tau_keeps_each_side_on_its_own_prompt():
         pair.test.scalars, [sigmoid(1.4), sigmoid(0.8), sigmoid(0.6)], rtol=1e-6
     )
     assert pair.direction_cosine == pytest.approx(0.6, abs=1e-6)
-    assert pair.demo.features is None and pair.demo.is_rank1
+    assert pair.demo.features is None and pair.demo.rank_one
 
 
 def test_s_below_tau_projects_both_sides_on_the_mean_language_feature():
@@ -115,7 +109,7 @@ def test_s_below_tau_projects_both_sides_on_the_mean_language_feature():
     np.testing.assert_allclose(pair.demo.scalars, [sigmoid(1), sigmoid(1), sigmoid(2)], rtol=1e-6)
     np.testing.assert_allclose(pair.test.scalars, [sigmoid(2), sigmoid(1), sigmoid(1)], rtol=1e-6)
     assert pair.direction_cosine == pytest.approx(1.0)
-    np.testing.assert_allclose(pair.test.dense()[0], sigmoid(2) * fused, rtol=1e-6)
+    np.testing.assert_allclose(pair.test.dense_features()[0], sigmoid(2) * fused, rtol=1e-6)
 
 
 def test_s_just_below_tau_takes_the_fused_branch():
@@ -136,17 +130,17 @@ def test_enhance_mode_projects_both_sides_on_the_demo_prompt_and_none_keeps_raw_
     expected = [sigmoid(float(x)) for x in TEST.features @ demo_language]
     np.testing.assert_allclose(enhanced.test.scalars, expected, rtol=1e-6)
     raw = align(DEMO, demo_language, TEST, test_language, "none", tau=0.63)
-    assert raw.branch == "raw" and not raw.demo.is_rank1 and raw.direction_cosine is None
-    np.testing.assert_array_equal(raw.test.dense(), TEST.features)
+    assert raw.branch == "raw" and not raw.demo.rank_one and raw.direction_cosine is None
+    np.testing.assert_array_equal(raw.test.dense_features(), TEST.features)
     assert raw.demo.dim == 2
 
 
 @pytest.mark.parametrize("mode", MODES)
 def test_fields_keep_points_and_normals(mode):
     pair = align(DEMO, np.array([1.0, 0]), TEST, np.array([0.0, 1]), mode, 0.63)
-    np.testing.assert_array_equal(pair.test.points_world, TEST.points_world)
-    np.testing.assert_array_equal(pair.demo.normals_world, DEMO.normals_world)
-    assert pair.demo.dense().shape == (3, 2)
+    np.testing.assert_array_equal(pair.test.points, TEST.points_world)
+    np.testing.assert_array_equal(pair.demo.normals, DEMO.normals_world)
+    assert pair.demo.dense_features().shape == (3, 2)
 
 
 def test_align_rejects_bad_input():

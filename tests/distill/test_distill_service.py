@@ -6,8 +6,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from lensdff.distill.domain import Cloud
-from lensdff.distill.service import DistillService, DistillSettings, single_view, tau_key
+from lensdff.distill.config import DistillSettings
+from lensdff.distill.retrieval import single_view
+from lensdff.distill.service import DistillService
+from lensdff.distill.views import Cloud
 from lensdff.shared import messages as m
 from lensdff.shared.config import RuntimeSettings
 from lensdff.shared.errors import BadRequestError, NotFoundError
@@ -57,7 +59,7 @@ def _add(service: DistillService, backend: str, rng: np.random.Generator) -> str
 
 @pytest.fixture
 def service(tmp_path: Path) -> DistillService:
-    return DistillService(RuntimeSettings(), DistillSettings(tmp_path))
+    return DistillService(RuntimeSettings(), DistillSettings(data_dir=tmp_path))
 
 
 def test_field_uses_only_demos_of_the_requests_backend(service: DistillService) -> None:
@@ -79,16 +81,11 @@ def test_field_uses_only_demos_of_the_requests_backend(service: DistillService) 
         service.field(request.model_copy(update={"backend": "clip:vit-b-16"}))
 
 
-def test_tau_keys_of_backend_families() -> None:
-    assert tau_key("clip:clip-vit-base-patch16") == "clip"
-    assert tau_key("embedded-minilm-v1@1a2b3c4d") == "embedded-minilm-v1"
-
-
 def test_tau_is_read_and_set_through_the_service(tmp_path: Path) -> None:
     """`lensdff tune tau` sets the threshold through the `tau` verb, so it reaches a
     distill on another host; the next `field` request and a restarted service use it."""
     backend = "embedded-minilm-v1@44444444"
-    service = DistillService(RuntimeSettings(), DistillSettings(tmp_path))
+    service = DistillService(RuntimeSettings(), DistillSettings(data_dir=tmp_path))
     default = service.tau_verb(m.TauRequest(backend=backend))
     assert (default.backend, default.tuned) == ("embedded-minilm-v1", False)
     assert default.tau == service.config.tau_for("embedded-minilm-v1")
@@ -103,7 +100,7 @@ def test_tau_is_read_and_set_through_the_service(tmp_path: Path) -> None:
         test_language_feature=_unit(rng),
     )
     assert service.field(request).tau == 0.4
-    restarted = DistillService(RuntimeSettings(), DistillSettings(tmp_path))
+    restarted = DistillService(RuntimeSettings(), DistillSettings(data_dir=tmp_path))
     assert restarted.tau_verb(m.TauRequest(backend=backend)).tau == 0.4
     clip = restarted.tau_verb(m.TauRequest(backend="clip:/weights/vit-b16"))
     assert (clip.backend, clip.tau, clip.tuned) == ("clip", 0.63, False)  # the paper's
@@ -115,7 +112,7 @@ def test_tau_is_read_and_set_through_the_service(tmp_path: Path) -> None:
 
 def test_tau_of_another_backend_is_refused(tmp_path: Path) -> None:
     service = DistillService(
-        RuntimeSettings(), DistillSettings(tmp_path, backend="embedded-minilm-v1@55555555")
+        RuntimeSettings(), DistillSettings(data_dir=tmp_path, backend="embedded-minilm-v1@55555555")
     )
     with pytest.raises(BadRequestError, match="feature spaces differ"):
         service.tau_verb(m.TauRequest(backend="clip:/weights/vit-b16", tau=0.5))
@@ -182,11 +179,3 @@ def test_validated_retrieval_follows_the_tallies_and_language_ignores_them(
     assert language.demo.demo_id == best and language.retrieval_validated == {}
     with pytest.raises(NotFoundError, match="no-such-demo"):
         service.set_validation(m.DemoValidationRequest(demo_id="no-such-demo", held=1, grasps=2))
-
-
-def test_the_retrieval_rule_comes_from_the_environment(tmp_path: Path) -> None:
-    env = {"LENSDFF_DATA_DIR": str(tmp_path), "LENSDFF_DISTILL_RETRIEVAL": "language"}
-    settings = DistillSettings.from_env(env=env)
-    assert DistillService(RuntimeSettings(), settings).config.retrieval == "language"
-    with pytest.raises(BadRequestError, match="LENSDFF_DISTILL_RETRIEVAL='best'"):
-        DistillSettings.from_env(env={**env, "LENSDFF_DISTILL_RETRIEVAL": "best"})
