@@ -12,7 +12,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from lensdff.evaluator.config import EvaluatorConfig
+from lensdff.evaluator.config import EvaluatorSettings
 from lensdff.evaluator.service import EvaluatorService
 from lensdff.shared.config import RuntimeSettings
 from lensdff.shared.messages import EvaluateRequest, Grasp, Scene
@@ -67,7 +67,7 @@ def main() -> None:
     rates = {}
     held = {}
     for workers in (1, 2):
-        service = EvaluatorService(RuntimeSettings(), EvaluatorConfig(workers=workers))
+        service = EvaluatorService(RuntimeSettings(), EvaluatorSettings(workers=workers))
         try:
             service.evaluate(
                 requests[0].model_copy(update={"grasps": requests[0].grasps[:workers]})
@@ -78,7 +78,7 @@ def main() -> None:
                 results.extend(service.evaluate(request).results)
             elapsed = time.perf_counter() - started
         finally:
-            service._pool.shutdown()
+            service.close()
         rates[workers] = total / elapsed
         held[workers] = sum(r.held_over_s["3"] for r in results)
         print(

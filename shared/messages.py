@@ -536,6 +536,31 @@ class EvaluateReply(Message):
     results: list[GraspResult]
 
 
+# A picture's side, pixels (`render`; `lensdff render-grasp` takes the same range).
+MIN_RENDER_SIDE = 16
+MAX_RENDER_SIDE = 4096
+
+
+class RenderRequest(Message):
+    """A picture of the hand at `grasp` on `target` in `scene`, as the evaluator has it:
+    with `settle`, after the trial's closing phase (gravity off, target pinned); the
+    camera beside the approach and above. `with_hand` false: the same view without it."""
+
+    scene: Scene
+    target: ObjectName  # an object's name, or its category or alias if only one has it
+    grasp: Grasp
+    width: int = Field(default=640, ge=MIN_RENDER_SIDE, le=MAX_RENDER_SIDE)
+    height: int = Field(default=480, ge=MIN_RENDER_SIDE, le=MAX_RENDER_SIDE)
+    settle: bool = True
+    with_hand: bool = True
+
+
+class RenderReply(Message):
+    rgb: RGBImage  # (height, width, 3)
+    # Hand links touching the target when closing ended; None without `settle`.
+    contacts: int | None = Field(default=None, ge=0)
+
+
 def message_types() -> dict[str, type[Message]]:
     """Every top-level message by name (the codec's type tag)."""
     return {cls.__name__: cls for cls in _all_subclasses(Message)}

@@ -39,6 +39,8 @@ from lensdff.shared.messages import (
     PerceiveRequest,
     PingReply,
     PingRequest,
+    RenderReply,
+    RenderRequest,
     SampleRequest,
     SceneReply,
     SceneRequest,
@@ -104,6 +106,13 @@ SERVICE_VERBS["evaluator"] = (
         EvaluateReply,
         "PyBullet grasp trials: time held, the >0/1/2/3 s buckets, contacts, penetration",
         max_payload_bytes=16 * MiB,
+    ),
+    VerbContract(
+        "render",
+        RenderRequest,
+        RenderReply,
+        "a picture (RGB) of the hand at a grasp on a scene's object, fingers closed",
+        max_payload_bytes=1 * MiB,
     ),
 )
 

@@ -370,4 +370,19 @@ MESSAGES: dict[type[m.Message], st.SearchStrategy[Any]] = {
         grasps=st.lists(grasps(), min_size=1, max_size=3),
     ),
     m.EvaluateReply: st.builds(m.EvaluateReply, results=st.lists(grasp_results, max_size=3)),
+    m.RenderRequest: st.builds(
+        m.RenderRequest,
+        scene=scenes,
+        target=names,
+        grasp=grasps(),
+        width=st.integers(m.MIN_RENDER_SIDE, m.MAX_RENDER_SIDE),
+        height=st.integers(m.MIN_RENDER_SIDE, m.MAX_RENDER_SIDE),
+        settle=st.booleans(),
+        with_hand=st.booleans(),
+    ),
+    m.RenderReply: st.builds(
+        m.RenderReply,
+        rgb=st.integers(1, 4).flatmap(lambda h: hnp.arrays(np.uint8, (h, h + 1, 3))),
+        contacts=st.none() | st.integers(0, 20),
+    ),
 }

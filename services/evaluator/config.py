@@ -1,14 +1,21 @@
-"""The evaluator's grasp-trial protocol: every constant in one place (docs/evaluation.md).
+"""The evaluator's grasp-trial protocol and its settings (docs/evaluation.md).
 
 Close to MultiGripperGrasp (and the paper's Isaac Sim pipeline): the object is pinned and
 gravity is off while the fingers close; gravity comes on once enough contacts are made
 (or closing ends); the grasp counts as held for as long as the object stays with the hand.
+
+`TrialProtocol` holds every protocol constant; `EvaluatorSettings` reads the overrides
+`LENSDFF_EVAL_<FIELD>` of all of them but `buckets_s`, and `LENSDFF_EVAL_WORKERS`.
 """
 
 from __future__ import annotations
 
 import os
 from dataclasses import dataclass, fields
+
+from lensdff.shared.settings import Settings
+from pydantic import Field
+from pydantic_settings import SettingsConfigDict
 
 
 @dataclass(frozen=True)
@@ -44,20 +51,46 @@ class TrialProtocol:
     buckets_s: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0)
 
 
-@dataclass(frozen=True)
-class EvaluatorConfig:
-    workers: int = 1  # trial worker processes
-    protocol: TrialProtocol = TrialProtocol()
+# The defaults of the settings below; the constants live in `TrialProtocol` alone.
+_PROTOCOL = TrialProtocol()
+# Protocol fields without a variable: the buckets are the paper's, not a setting.
+FIXED_PROTOCOL_FIELDS = frozenset({"buckets_s"})
 
-    @classmethod
-    def from_env(cls, env: dict[str, str] | None = None) -> EvaluatorConfig:
-        env = dict(os.environ) if env is None else env
-        overrides = {}
-        for item in fields(TrialProtocol):
-            name = f"LENSDFF_EVAL_{item.name.upper()}"
-            if name in env and item.name != "buckets_s":
-                overrides[item.name] = type(getattr(TrialProtocol(), item.name))(env[name])
-        return cls(
-            workers=int(env.get("LENSDFF_EVAL_WORKERS", os.cpu_count() or 1)),
-            protocol=TrialProtocol(**overrides),
-        )
+
+def _default_workers() -> int:
+    return os.cpu_count() or 1
+
+
+class EvaluatorSettings(Settings):
+    """The evaluator process's settings: `LENSDFF_EVAL_WORKERS` and one
+    `LENSDFF_EVAL_<FIELD>` per `TrialProtocol` field (but `buckets_s`)."""
+
+    # Merged with `Settings.model_config` (pydantic merges a parent's config).
+    model_config = SettingsConfigDict(env_prefix="LENSDFF_EVAL_")
+
+    workers: int = Field(default_factory=_default_workers, ge=1)  # trial worker processes
+    time_step_s: float = Field(_PROTOCOL.time_step_s, gt=0)
+    solver_iterations: int = Field(_PROTOCOL.solver_iterations, ge=1)
+    solver_residual_threshold_m_s: float = Field(_PROTOCOL.solver_residual_threshold_m_s, ge=0)
+    gravity_m_s2: float = Field(_PROTOCOL.gravity_m_s2, gt=0)
+    close_duration_s: float = Field(_PROTOCOL.close_duration_s, ge=0)
+    close_ramp_fraction: float = Field(_PROTOCOL.close_ramp_fraction, gt=0, le=1)
+    joint_force_scale: float = Field(_PROTOCOL.joint_force_scale, ge=0)
+    contact_threshold: int = Field(_PROTOCOL.contact_threshold, ge=0)
+    hold_duration_s: float = Field(_PROTOCOL.hold_duration_s, ge=0)
+    drop_distance_m: float = Field(_PROTOCOL.drop_distance_m, ge=0)
+    penetration_tolerance_m: float = Field(_PROTOCOL.penetration_tolerance_m, ge=0)
+    target_penetration_tolerance_m: float = Field(_PROTOCOL.target_penetration_tolerance_m, ge=0)
+    joint_limit_tolerance_rad: float = Field(_PROTOCOL.joint_limit_tolerance_rad, ge=0)
+    away_depth_m: float = Field(_PROTOCOL.away_depth_m, gt=0)
+    away_spacing_m: float = Field(_PROTOCOL.away_spacing_m, gt=0)
+
+    @property
+    def protocol(self) -> TrialProtocol:
+        """The trial protocol with these settings' overrides."""
+        overrides = {
+            item.name: getattr(self, item.name)
+            for item in fields(TrialProtocol)
+            if item.name not in FIXED_PROTOCOL_FIELDS
+        }
+        return TrialProtocol(**overrides)

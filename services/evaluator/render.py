@@ -1,4 +1,5 @@
-"""A picture of the hand grasping an object: `lensdff render-grasp` (PNG, for reports).
+"""A picture of the hand grasping an object: the evaluator's `render` verb and its offline
+command line, `python -m lensdff.evaluator.render` (`lensdff render-grasp`, a PNG).
 
 The world is the evaluator's own (`trials.WorldCache`): the scene rebuilt, the hand placed
 at the grasp with its pre-shape, and, with `settle`, the trial's closing phase run (gravity
@@ -27,7 +28,7 @@ import pybullet
 from lensdff.evaluator.config import TrialProtocol
 from lensdff.evaluator.trials import WorldCache, close_fingers, place_hand
 from lensdff.shared.errors import BadRequestError, LensdffError
-from lensdff.shared.messages import Grasp, Scene
+from lensdff.shared.messages import MAX_RENDER_SIDE, MIN_RENDER_SIDE, Grasp, Scene
 from lensdff.shared.sim.camera import CameraIntrinsics, look_at, render_observation
 from lensdff.shared.sim.objects import ObjectLibrary
 from lensdff.shared.sim.scene import make_scene, scene_object
@@ -113,7 +114,16 @@ def grasp_view_pose(
     return look_at(looked_at + view.distance_m * direction, looked_at)
 
 
-def render_grasp(
+@dataclass(frozen=True)
+class GraspPicture:
+    """A rendered grasp: the picture and, after closing, the hand's contacts."""
+
+    rgb: np.ndarray  # (height, width, 3) uint8
+    # Hand links touching the target when closing ended; None when the fingers did not close.
+    contacts: int | None
+
+
+def render_grasp_view(
     scene: Scene,
     target: str,
     grasp: Grasp,
@@ -124,20 +134,23 @@ def render_grasp(
     with_hand: bool = True,
     protocol: TrialProtocol | None = None,
     library: ObjectLibrary | None = None,
-) -> np.ndarray:
-    """`rgb: (height, width, 3) uint8` of the hand at `grasp` on `target` in `scene`.
+) -> GraspPicture:
+    """The hand at `grasp` on `target` in `scene`, seen by the grasp camera (`GraspView`).
 
-    `settle` runs the trial's closing phase first. `with_hand=False` renders the same view
-    with the hand taken out of sight (a reference picture for tests).
+    `target` is an object's name in `scene`, or its category or alias if only one object
+    has it (`SceneError` otherwise). `settle` runs the trial's closing phase first;
+    `with_hand=False` renders the same view with the hand taken out of sight (a reference
+    picture for tests). The evaluator's `render` verb calls this in a worker process.
     """
     item = scene_object(scene, target, library)
     protocol = protocol or TrialProtocol()
     worlds = WorldCache(max_worlds=1, library=library)
+    contacts = None
     try:
         built = worlds.get(scene)
         place_hand(built, grasp, protocol)
         if settle:
-            close_fingers(built.world, built.hand, item.name, grasp, protocol)
+            contacts = close_fingers(built.world, built.hand, item.name, grasp, protocol)
         if not with_hand:
             pybullet.resetBasePositionAndOrientation(
                 built.hand.body_id,
@@ -151,7 +164,35 @@ def render_grasp(
         )
     finally:
         worlds.close()
-    return observation.rgb
+    return GraspPicture(rgb=observation.rgb, contacts=contacts)
+
+
+def render_grasp(
+    scene: Scene,
+    target: str,
+    grasp: Grasp,
+    width: int = 640,
+    height: int = 480,
+    settle: bool = True,
+    *,
+    with_hand: bool = True,
+    protocol: TrialProtocol | None = None,
+    library: ObjectLibrary | None = None,
+) -> np.ndarray:
+    """`rgb: (height, width, 3) uint8` of the hand at `grasp` on `target` in `scene`
+    (`render_grasp_view`'s picture, same options)."""
+    picture = render_grasp_view(
+        scene,
+        target,
+        grasp,
+        width,
+        height,
+        settle,
+        with_hand=with_hand,
+        protocol=protocol,
+        library=library,
+    )
+    return picture.rgb
 
 
 def render_grasp_png(
@@ -228,8 +269,13 @@ def build_parser() -> argparse.ArgumentParser:
 def render_grasp_main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        if not (16 <= args.width <= 4096 and 16 <= args.height <= 4096):
-            raise BadRequestError("--width and --height must be 16..4096 pixels")
+        if not (
+            MIN_RENDER_SIDE <= args.width <= MAX_RENDER_SIDE
+            and MIN_RENDER_SIDE <= args.height <= MAX_RENDER_SIDE
+        ):
+            raise BadRequestError(
+                f"--width and --height must be {MIN_RENDER_SIDE}..{MAX_RENDER_SIDE} pixels"
+            )
         scene = make_scene(args.scene_seed, [args.object], n_objects=1)
         target = scene.objects[0].name
         if args.grasp_file is None:

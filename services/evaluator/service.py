@@ -1,166 +1,120 @@
-"""Evaluator service, Zenoh endpoints: PyBullet scenes, rendered views and grasp trials.
+"""Evaluator service, Zenoh endpoints: PyBullet scenes, rendered views, grasp trials and
+grasp pictures.
 
-Trials and renders run in worker processes (spawned, never forked: a forked child cannot
-use the parent's Zenoh session). Every trial builds its world in a fresh headless
-PyBullet client, so a result depends only on its inputs, not on the worker count or on
-which trials ran before.
+Every verb's simulation runs in the worker processes of `workers.SimulationPool`, never on
+the service's threads; this module checks the requests (`checks.py`) and turns messages
+into jobs and jobs' results into replies.
 """
 
 from __future__ import annotations
 
-import logging
-import multiprocessing
 import sys
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 
-import numpy as np
-from lensdff.evaluator.config import EvaluatorConfig, TrialProtocol
+from lensdff.evaluator.checks import check_grasps, check_target
+from lensdff.evaluator.config import EvaluatorSettings
+from lensdff.evaluator.workers import (
+    SimulationPool,
+    make_scene_job,
+    observe_job,
+    render_job,
+    trial_job,
+)
 from lensdff.shared.config import RuntimeSettings
-from lensdff.shared.errors import BadRequestError, UnavailableError
-from lensdff.shared.hand.params import JOINT_LOWER_RAD, JOINT_NAMES, JOINT_UPPER_RAD
+from lensdff.shared.errors import BadRequestError
 from lensdff.shared.messages import (
     EvaluateReply,
     EvaluateRequest,
-    Grasp,
-    GraspResult,
-    Observation,
     ObserveReply,
     ObserveRequest,
-    Scene,
+    RenderReply,
+    RenderRequest,
     SceneReply,
     SceneRequest,
 )
 from lensdff.shared.runtime import Service, run_service
-
-log = logging.getLogger(__name__)
-
-
-# ---- worker processes -------------------------------------------------------------------
-def _init_worker() -> None:
-    import pybullet  # noqa: F401  (import once per worker, not per trial)
-
-
-def _trial(scene: Scene, target: str, grasp: Grasp, protocol: TrialProtocol) -> GraspResult:
-    from lensdff.evaluator.trials import WorldCache, run_trial
-
-    # A fresh world per trial: a world reused across trials (restoreState) was measured to
-    # change 1 of 120 benchmark outcomes with the worker count (docs/evaluation.md, Speed).
-    worlds = WorldCache(max_worlds=1, visual=False)  # simulated, never rendered
-    try:
-        return run_trial(scene, target, grasp, protocol, worlds)
-    finally:
-        worlds.close()
-
-
-def _observe(request: ObserveRequest) -> list[Observation]:
-    from lensdff.shared.sim.camera import CameraIntrinsics, DepthNoise, demo_views, observe
-    from lensdff.shared.sim.camera import test_views as wrist_views
-
-    camera = CameraIntrinsics.d435(request.width, request.height)
-    if request.view_set == "demo":
-        if request.target is None:
-            raise BadRequestError("demo views circle a target: give `target`")
-        poses = demo_views(request.scene, request.target, camera=camera)
-    else:
-        poses = wrist_views(request.scene, request.target, camera=camera)
-    noise = DepthNoise() if request.depth_noise else None
-    return observe(request.scene, poses, camera, depth_noise=noise, noise_seed=request.noise_seed)
-
-
-def _make_scene(request: SceneRequest) -> Scene:
-    from lensdff.shared.sim.scene import make_scene
-
-    return make_scene(request.seed, request.objects, n_objects=request.n_objects)
-
-
-# ---- validation that needs no simulator ---------------------------------------------------
-def check_grasps(grasps: Sequence[Grasp], tolerance_rad: float) -> None:
-    """Joints within the hand's limits, give or take `tolerance_rad` (NaN, inf and
-    non-rigid poses fail in the message)."""
-    for index, grasp in enumerate(grasps):
-        for field in ("joints_pre_rad", "joints_target_rad"):
-            joints = np.asarray(getattr(grasp, field))
-            low = joints < JOINT_LOWER_RAD - tolerance_rad
-            high = joints > JOINT_UPPER_RAD + tolerance_rad
-            if low.any() or high.any():
-                bad = [JOINT_NAMES[i] for i in np.flatnonzero(low | high)]
-                raise BadRequestError(
-                    f"grasp {index}: {field} outside the hand's joint limits at "
-                    f"{', '.join(bad)} (limits in docs/primitives.md)"
-                )
-
-
-def check_target(scene: Scene, target: str) -> None:
-    names = [item.name for item in scene.objects]
-    if target not in names:
-        raise BadRequestError(
-            f"target {target!r} is not in scene {scene.scene_id!r}; it has "
-            f"{', '.join(names) or 'no objects'}"
-        )
+from lensdff.shared.settings import load_settings
 
 
 class EvaluatorService(Service):
     name = "evaluator"
 
-    def __init__(self, settings: RuntimeSettings, config: EvaluatorConfig | None = None) -> None:
+    def __init__(self, settings: RuntimeSettings, config: EvaluatorSettings | None = None) -> None:
+        # Read first: a bad LENSDFF_EVAL_* stops the process before any worker or session.
+        self.config = config or load_settings(EvaluatorSettings)
+        self.protocol = self.config.protocol
         super().__init__(settings)
-        self.config = config or EvaluatorConfig.from_env()
-        self._pool = self._new_pool()
+        self.pool = SimulationPool(self.config.workers)
         self.serve("scene", self.scene)
         self.serve("observe", self.observe)
         self.serve("evaluate", self.evaluate)
-
-    def _new_pool(self) -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(
-            max_workers=self.config.workers,
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=_init_worker,
-        )
+        self.serve("render", self.render)
 
     def backends(self) -> dict[str, str]:
         return {"simulator": "pybullet", "trial_workers": str(self.config.workers)}
 
-    def _run(self, function, *iterables):  # type: ignore[no-untyped-def]
-        try:
-            return list(self._pool.map(function, *iterables))
-        except BrokenProcessPool:
-            # A worker died (out of memory, killed): start a fresh pool for the next call.
-            self._pool = self._new_pool()
-            raise UnavailableError(
-                "a simulation worker died during this request; the pool was restarted, "
-                "retry the request"
-            ) from None
-
     def scene(self, request: SceneRequest) -> SceneReply:
-        (scene,) = self._run(_make_scene, [request])
+        (scene,) = self.pool.map(
+            make_scene_job, [request.seed], [request.objects], [request.n_objects]
+        )
         return SceneReply(scene=scene)
 
     def observe(self, request: ObserveRequest) -> ObserveReply:
         if request.target is not None:
             check_target(request.scene, request.target)
-        (observations,) = self._run(_observe, [request])
+        elif request.view_set == "demo":
+            raise BadRequestError("demo views circle a target: give `target`")
+        (observations,) = self.pool.map(
+            observe_job,
+            [request.scene],
+            [request.view_set],
+            [request.target],
+            [request.width],
+            [request.height],
+            [request.depth_noise],
+            [request.noise_seed],
+        )
         return ObserveReply(observations=observations)
 
     def evaluate(self, request: EvaluateRequest) -> EvaluateReply:
         check_target(request.scene, request.target)
-        check_grasps(request.grasps, self.config.protocol.joint_limit_tolerance_rad)
+        check_grasps(request.grasps, self.protocol.joint_limit_tolerance_rad)
         count = len(request.grasps)
-        results = self._run(
-            _trial,
+        results = self.pool.map(
+            trial_job,
             [request.scene] * count,
             [request.target] * count,
             request.grasps,
-            [self.config.protocol] * count,
+            [self.protocol] * count,
         )
         return EvaluateReply(results=results)
+
+    def render(self, request: RenderRequest) -> RenderReply:
+        # The target is resolved in the worker as `lensdff render-grasp` resolves it (a
+        # name, or a category or alias only one object has); unknown: a bad request.
+        check_grasps([request.grasp], self.protocol.joint_limit_tolerance_rad)
+        (picture,) = self.pool.map(
+            render_job,
+            [request.scene],
+            [request.target],
+            [request.grasp],
+            [request.width],
+            [request.height],
+            [request.settle],
+            [request.with_hand],
+            [self.protocol],
+        )
+        return RenderReply(rgb=picture.rgb, contacts=picture.contacts)
+
+    def close(self) -> None:
+        """Stop the worker processes and wait for them (a service used without `run`)."""
+        self.pool.shutdown(wait=True)
 
     def run(self) -> None:
         try:
             super().run()
         finally:
-            self._pool.shutdown(wait=False, cancel_futures=True)
+            self.pool.shutdown(wait=False)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -13,15 +13,12 @@
 `held_s` is the time held beyond what a free fall over `drop_distance_m` takes, so an
 object the hand does not touch scores 0 s.
 
-Speed (docs/evaluation.md, "Speed"): building a world (the objects' collision and render
-meshes, the hand's URDF) costs 25-85 ms (about 33 ms without the render meshes, which
-trial worlds leave out), a large part of a missed trial, so a
-`WorldCache` builds each scene once, in its own client, with the hand loaded, and saves
-that state (`saveState`); every trial starts with `restoreState`. Measured: on the
-benchmark's multi-object scenes a reused world changed 1 of 120 outcomes with the trial
-history, so the service builds a fresh cache per trial until that is found. Supports are
-taken away by moving them far out of reach rather than removing the bodies, so the saved
-state stays valid.
+Building a world (the objects' meshes, the hand's URDF) is a large part of a missed
+trial, so a `WorldCache` can build each scene once, in its own client, with the hand
+loaded, and save that state (`saveState`); every trial starts with `restoreState`. The
+service still builds a fresh cache per trial (`workers.trial_job`). Supports are taken
+away by moving them far out of reach rather than removing the bodies, so the saved state
+stays valid. Chosen by measurement: docs/experiments/2026-12-13-evaluator-trial-worlds.md.
 """
 
 from __future__ import annotations
@@ -93,8 +90,8 @@ class WorldCache:
 
     Each world lives in its own headless client (DIRECT), so a cached scene never sees the
     bodies of another. `close` disconnects them all. `visual=False` builds the objects
-    without render meshes: worlds for trials only (the same dynamics, half the build
-    time); `render-grasp` keeps them.
+    without render meshes: worlds for trials only (the same dynamics, a quicker build);
+    `render-grasp` keeps them.
     """
 
     def __init__(

@@ -1,11 +1,16 @@
-"""The grasp picture: a PNG of the right size in which the hand is visible."""
+"""The grasp picture: a PNG of the right size in which the hand is visible, the same from
+the `render` verb as from `render_grasp_png`."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+from lensdff.evaluator.config import EvaluatorSettings
 from lensdff.evaluator.render import (
     example_wrap,
     grasp_from_json,
@@ -14,8 +19,11 @@ from lensdff.evaluator.render import (
     render_grasp_main,
     render_grasp_png,
 )
+from lensdff.evaluator.service import EvaluatorService
+from lensdff.shared import codec
+from lensdff.shared.config import RuntimeSettings
 from lensdff.shared.errors import BadRequestError
-from lensdff.shared.messages import Scene
+from lensdff.shared.messages import RenderReply, RenderRequest, Scene
 from lensdff.shared.sim.scene import make_scene
 from PIL import Image
 
@@ -71,3 +79,65 @@ def test_command_line_writes_the_png_and_refuses_unknown_objects(
         assert image.size == (96, 72)
     assert render_grasp_main(["--object", "flying saucer", "--out", str(tmp_path / "x.png")]) == 2
     assert "flying saucer" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def service() -> Iterator[EvaluatorService]:
+    """The evaluator without a session: its verbs called directly, in its worker processes."""
+    evaluator = EvaluatorService(RuntimeSettings(), EvaluatorSettings(workers=1))
+    yield evaluator
+    evaluator.close()
+
+
+@pytest.mark.parametrize(
+    ("width", "height", "settle"), [(WIDTH, HEIGHT, True), (480, 360, True), (WIDTH, HEIGHT, False)]
+)
+def test_the_render_verb_gives_the_png_of_render_grasp_png(
+    service: EvaluatorService,
+    can_scene: Scene,
+    tmp_path: Path,
+    width: int,
+    height: int,
+    settle: bool,
+) -> None:
+    grasp = example_wrap(can_scene, "soup can")
+    request = RenderRequest(
+        scene=can_scene, target="soup can", grasp=grasp, width=width, height=height, settle=settle
+    )
+    # Through the wire codec, as a client receives it.
+    reply = codec.decode(codec.encode_frame(service.render(request)), RenderReply)
+    assert isinstance(reply, RenderReply) and reply.rgb.shape == (height, width, 3)
+    assert (reply.contacts is not None) == settle
+    direct = render_grasp_png(
+        can_scene, "soup can", grasp, tmp_path / "direct.png", width, height, settle=settle
+    )
+    via_verb = tmp_path / "verb.png"
+    Image.fromarray(np.asarray(reply.rgb), mode="RGB").save(via_verb, format="PNG")
+    assert via_verb.read_bytes() == direct.read_bytes()
+
+
+def test_the_render_verb_refuses_unknown_targets_and_bent_joints(
+    service: EvaluatorService, can_scene: Scene
+) -> None:
+    grasp = example_wrap(can_scene, "soup can")
+    with pytest.raises(BadRequestError, match="no object 'mug'"):
+        service.render(RenderRequest(scene=can_scene, target="mug", grasp=grasp))
+    joints = grasp.joints_target_rad.copy()
+    joints[4] = 2.5  # index j1 beyond 85 degrees
+    bent = grasp.model_copy(update={"joints_target_rad": joints})
+    with pytest.raises(BadRequestError, match="index_j1"):
+        service.render(RenderRequest(scene=can_scene, target="soup can", grasp=bent))
+
+
+def test_the_offline_command_runs_as_a_module(can_scene: Scene, tmp_path: Path) -> None:
+    """`python -m lensdff.evaluator.render` takes `lensdff render-grasp`'s flags."""
+    out = tmp_path / "module.png"
+    done = subprocess.run(
+        [sys.executable, "-m", "lensdff.evaluator.render", "--out", str(out), "--width", "64"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr
+    with Image.open(out) as image:
+        assert image.size == (64, 480)

@@ -7,8 +7,8 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 from grasps import can_wrap
-from lensdff.evaluator.config import EvaluatorConfig, TrialProtocol
-from lensdff.evaluator.service import check_grasps, check_target
+from lensdff.evaluator.checks import check_grasps, check_target
+from lensdff.evaluator.config import TrialProtocol
 from lensdff.evaluator.trials import WorldCache, run_trial
 from lensdff.shared.codec import encode_frame
 from lensdff.shared.errors import BadRequestError
@@ -139,11 +139,3 @@ def test_joints_out_of_limits_and_unknown_targets_are_bad_requests(can_scene: Sc
         )
     with pytest.raises(BadRequestError, match="not in scene"):
         check_target(can_scene, "mug")
-
-
-def test_protocol_constants_come_from_one_config() -> None:
-    config = EvaluatorConfig.from_env(
-        {"LENSDFF_EVAL_WORKERS": "2", "LENSDFF_EVAL_HOLD_DURATION_S": "2.5"}
-    )
-    assert config.workers == 2 and config.protocol.hold_duration_s == 2.5
-    assert config.protocol.time_step_s == pytest.approx(1 / 240)

@@ -1,11 +1,11 @@
-"""The evaluator over the live stack: scene -> observe -> evaluate through Zenoh."""
+"""The evaluator over the live stack: scene -> observe -> evaluate, and render, through Zenoh."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from grasps import can_wrap
-from lensdff.evaluator.config import EvaluatorConfig
+from lensdff.evaluator.config import EvaluatorSettings
 from lensdff.evaluator.service import EvaluatorService
 from lensdff.shared import codec
 from lensdff.shared import messages as m
@@ -82,6 +82,32 @@ def test_bad_grasps_and_scenes_are_typed_errors(client: Client) -> None:
     assert client.request("evaluator", "health").status == "ok"
 
 
+def test_render_over_zenoh_gives_a_picture_of_the_grasp(client: Client) -> None:
+    scene = client.request(
+        "evaluator", "scene", m.SceneRequest(seed=3, objects=["soup can"], n_objects=1)
+    ).scene
+    reply = client.request(
+        "evaluator",
+        "render",
+        m.RenderRequest(scene=scene, target="soup can", grasp=_wrap(scene), width=320, height=240),
+        timeout_s=60,
+    )
+    assert isinstance(reply, m.RenderReply) and reply.rgb.shape == (240, 320, 3)
+    assert reply.rgb.dtype == np.uint8
+    # Not blank: the table, the can and the hand make many distinct colours.
+    assert reply.rgb.reshape(-1, 3).std(axis=0).max() > 10
+    assert len(np.unique(reply.rgb.reshape(-1, 3), axis=0)) > 50
+    assert reply.contacts is not None and reply.contacts >= 1  # the fingers closed on it
+    with pytest.raises(BadRequestError, match="no object 'mug'"):
+        client.request(
+            "evaluator",
+            "render",
+            m.RenderRequest(scene=scene, target="mug", grasp=_wrap(scene)),
+            timeout_s=60,
+        )
+    assert client.request("evaluator", "health").status == "ok"
+
+
 def test_results_do_not_depend_on_the_worker_count() -> None:
     from lensdff.shared.sim.scene import make_scene
 
@@ -92,10 +118,10 @@ def test_results_do_not_depend_on_the_worker_count() -> None:
     )
     results = []
     for workers in (1, 2):
-        service = EvaluatorService(RuntimeSettings(), EvaluatorConfig(workers=workers))
+        service = EvaluatorService(RuntimeSettings(), EvaluatorSettings(workers=workers))
         try:
             results.append(service.evaluate(request).results)
         finally:
-            service._pool.shutdown()
+            service.close()
     replies = [codec.encode_frame(m.EvaluateReply(results=r)) for r in results]
     assert replies[0] == replies[1]  # to the last bit

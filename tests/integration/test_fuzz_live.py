@@ -8,8 +8,9 @@ an array table entry broken (dtype, shape, offset, length), NaN/inf array data, 
 oversize payload. Every answer must be a valid reply or a typed `bad_request`/`not_found`,
 within the timeout; afterwards every service still runs (same pid) and answers health.
 
-Generated requests of four verbs never get past validation (`demos/add`, `field`,
-`evaluate`, evaluator `observe`: random backends, scenes, objects, demo ids), so for these
+Generated requests of five verbs never get past validation (`demos/add`, `field`,
+`evaluate`, evaluator `observe` and `render`: random backends, scenes, objects, demo ids,
+joints), so for these
 most cases start instead from a real request, perturbed (`NEAR_VALID`; outcome names
 "near:..."): the backend the live perception reports, clouds it perceived, prompt
 features it embedded, the evaluator's scenes, demos the fixture stored, in-limit joints
@@ -107,6 +108,16 @@ REQUESTS: dict[type[m.Message], st.SearchStrategy[Any]] = {
         target=st.sampled_from(["soup can", "mug", "x"]),
         grasps=st.lists(grasps(), min_size=1, max_size=2),
     ),
+    m.RenderRequest: st.builds(
+        m.RenderRequest,
+        scene=MESSAGES[m.SceneReply].map(lambda reply: reply.scene),
+        target=st.sampled_from(["soup can", "mug", "x"]),
+        grasp=grasps(),
+        width=st.integers(16, 64),
+        height=st.integers(16, 64),
+        settle=st.booleans(),
+        with_hand=st.booleans(),
+    ),
     m.SampleRequest: sample_requests().map(
         lambda r: r.model_copy(update={"num_grasps": min(r.num_grasps, 16)})
     ),
@@ -202,7 +213,7 @@ MUTATIONS = (
 
 
 # ---- near-valid requests: real ones, perturbed ----------------------------------------
-# The four verbs whose generated requests never pass validation get requests built from
+# The five verbs whose generated requests never pass validation get requests built from
 # what the live stack really accepts (`Live`, gathered once by the `live` fixture). The
 # simplest draw of every choice below is the accepted one (hypothesis tries it first);
 # the other choices refuse or strain the request on purpose.
@@ -436,16 +447,33 @@ def near_observes(draw: st.DrawFn, live: Live) -> m.ObserveRequest:
     )
 
 
+@st.composite
+def near_renders(draw: st.DrawFn, live: Live) -> m.RenderRequest:
+    scene = draw(near_scenes(live))
+    in_scene = [item.name for item in scene.objects]
+    target = draw(st.sampled_from(in_scene)) if not rare(draw, 8) else draw(names)
+    return m.RenderRequest(
+        scene=scene,
+        target=target,
+        grasp=draw(near_grasps(live, scene, target)),
+        width=draw(st.integers(16, 64)),
+        height=draw(st.integers(16, 64)),
+        settle=draw(st.booleans()),
+        with_hand=draw(st.booleans()),
+    )
+
+
 NEAR_VALID: dict[str, Any] = {  # "service/verb" -> (Live -> strategy of requests)
     "distill/demos/add": near_demo_adds,
     "distill/field": near_fields,
     "evaluator/evaluate": near_evaluates,
     "evaluator/observe": near_observes,
+    "evaluator/render": near_renders,
 }
 
 
 def check_reply(request: m.Message, reply: m.Message) -> None:
-    """An ok reply to an undamaged request of the four verbs fits the request."""
+    """An ok reply to an undamaged request of the five verbs fits the request."""
     if isinstance(request, m.DemoAddRequest):
         assert isinstance(reply, m.DemoAddReply)
         demo = reply.demo
@@ -477,6 +505,10 @@ def check_reply(request: m.Message, reply: m.Message) -> None:
         assert isinstance(reply, m.ObserveReply) and len(reply.observations) >= 1
         for observation in reply.observations:
             assert observation.rgb.shape == (request.height, request.width, 3)
+    elif isinstance(request, m.RenderRequest):
+        assert isinstance(reply, m.RenderReply)
+        assert reply.rgb.shape == (request.height, request.width, 3)
+        assert (reply.contacts is not None) == request.settle
 
 
 @st.composite
