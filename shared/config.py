@@ -24,7 +24,6 @@ from pydantic_settings import NoDecode
 
 DEFAULT_ROUTER_PORT = 7447
 DEFAULT_ROUTER_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}"
-DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 
 
 def lensdff_home(env: Mapping[str, str] | None = None) -> Path:
@@ -54,7 +53,7 @@ ENV: dict[str, tuple[str, str]] = {
     "QUEUE_SIZE": ("--queue-size", "requests waiting beyond the busy workers (default 16)"),
     "MAX_PAYLOAD": (
         "--max-payload",
-        "payload limits per verb, e.g. 'ping=16MB,*=64MB' (oversize is refused undecoded)",
+        "payload limits per verb, e.g. 'ping=16MiB,*=64MiB' (oversize is refused undecoded)",
     ),
     "SHUTDOWN_GRACE_S": ("--shutdown-grace-s", "time in-flight requests get on SIGTERM"),
     "LOG_LEVEL": ("--log-level", "DEBUG, INFO (default), WARNING"),
