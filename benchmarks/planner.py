@@ -36,13 +36,10 @@ from dataclasses import replace
 
 import numpy as np
 import torch
-from lensdff.planner.optimize import (
-    DemoGrasp,
-    HandPoints,
-    PlannerConfig,
-    dense_energy,
-    optimize,
-)
+from lensdff.planner.config import PlannerConfig
+from lensdff.planner.energy import dense_energy
+from lensdff.planner.hand_points import HandPoints
+from lensdff.planner.optimize import DemoGrasp, optimize
 from lensdff.planner.sampler import sample_grasps
 from lensdff.shared.grasping.features import FeatureField
 from lensdff.shared.hand.grasp import matrix_from_rotation_6d, rotation_6d_from_matrix

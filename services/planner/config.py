@@ -66,17 +66,18 @@ class PlannerSettings(Settings):
 
     n_init: int = Field(10, ge=1, description="initial grasps optimised together (paper)")
     # Ours: `initial_per_grasp` initial grasps per grasp asked for, the lowest-energy ones
-    # returned (docs/benchmark.md, "More initial grasps"); 1 is the paper's.
-    # Chosen by measurement: docs/experiments/2026-12-20-planner-initial-grasps.md.
+    # returned; 1 is the paper's.
+    # Chosen by measurement: docs/experiments/2026-12-13-initial-grasps.md.
     initial_per_grasp: int = Field(16, ge=1, description="initial grasps per returned grasp")
     # Ours: grasps whose palm approach axis (x, toward the object) rises more than this
-    # (its world z component; z is up) are ranked after the others, each group by energy
-    # (docs/benchmark.md, "Approach from below"). inf: by energy alone.
+    # (its world z component; z is up) are ranked after the others, each group by energy.
+    # inf: by energy alone.
+    # Chosen by measurement: docs/experiments/2026-12-13-approach-rule.md.
     max_approach_rise: Annotated[FloatOrInf, _at_least(-1.0)] = Field(
         0.15, description="approach z above which a grasp ranks last (inf: never)"
     )
-    # The paper's 300 for 10 grasps; ours 150 for more initial grasps (docs/benchmark.md).
-    # Chosen by measurement: docs/experiments/2026-12-20-planner-initial-grasps.md.
+    # The paper's 300 for 10 grasps; ours 150 for more initial grasps.
+    # Chosen by measurement: docs/experiments/2026-12-13-initial-grasps.md.
     iterations: int = Field(150, ge=1, description="Adam iterations")
     lr: float = Field(1e-2, gt=0, description="Adam learning rate (paper)")
     lambda_norm: float = Field(1e-2, ge=0, description="weight of E_norm (paper)")
@@ -90,8 +91,8 @@ class PlannerSettings(Settings):
     torch_threads: int = Field(1, ge=1, description="intra-op threads while optimising")
     fk_table_steps: int = Field(256, ge=1, description="FK table steps of the finger points")
     # Ours: the table / scene-point penalty E_coll and the clearance ranking; the paper's
-    # protocol has no table (docs/benchmark.md, "Grasps a robot could execute").
-    # Chosen by measurement: docs/experiments/2026-12-14-planner-collision-penalty.md.
+    # protocol has no table.
+    # Chosen by measurement: docs/experiments/2026-12-14-collision-penalty.md.
     use_collision: bool = Field(True, description="the collision penalty E_coll")
     collision_weight: float = Field(1.0, ge=0, description="weight of E_coll")
     collision_margin_m: float = Field(0.01, ge=0, description="clearance to scene points (m)")
@@ -100,9 +101,10 @@ class PlannerSettings(Settings):
     # ones (the evaluator flags 5 mm as pre-grasp penetration).
     clearance_tolerance_m: float = Field(0.005, ge=0, description="pre-shape depth ranked last")
     contact_push_rad: float = Field(0.3, ge=0, description="target joints past contact (rad)")
-    # Pre-shape (docs/benchmark.md, "The pre-shape"): for these primitives the optimised
-    # joints opened `preshape_open_rad` against their closing direction, never past the
-    # primitive's open shape (inf: the open shape itself); for the others the open shape.
+    # Pre-shape: for these primitives the optimised joints opened `preshape_open_rad`
+    # against their closing direction, never past the primitive's open shape (inf: the
+    # open shape itself); for the others the open shape.
+    # Chosen by measurement: docs/experiments/2026-12-13-preshape.md.
     preshape_open_primitives: PrimitiveList = Field(
         ("tripod", "hook"), description="primitives that start from their optimised joints"
     )

@@ -71,8 +71,9 @@ class HandPoints:
     iteration instead of the whole FK chain. With None, the FK runs at every call.
 
     Inside the optimiser the points travel as planes, (B, 3, M): the palm's rigid motion
-    is then one (3, 3) @ (3, M) product per grasp, several times faster on a CPU than
-    (M, 3) @ (3, 3), and `weighted_scalars_planes` reads them without a copy.
+    is then one (3, 3) @ (3, M) product per grasp, faster on a CPU than (M, 3) @ (3, 3),
+    and `weighted_scalars_planes` reads them without a copy (chosen by measurement:
+    docs/experiments/2026-12-18-planner-loop-speed.md).
     """
 
     def __init__(self, config: PlannerConfig, primitive: str):

@@ -13,7 +13,7 @@ Each result's target joints are the optimised joints pushed `contact_push_rad` f
 in the primitive's closing direction (`pushed_target`), as the paper's impedance
 controller presses past the contact; its pre-shape is the primitive's open shape, or for
 the primitives in `preshape_open_primitives` the optimised joints opened
-`preshape_open_rad` (`opened_preshape`; docs/benchmark.md, "The pre-shape"). Results come
+`preshape_open_rad` (`opened_preshape`; docs/experiments/2026-12-13-preshape.md). Results come
 back ordered by final energy (`lensdff.planner.ranking`).
 """
 

@@ -7,8 +7,8 @@ one is nearly parallel to x), with a random sign; z = x cross y (along the finge
 the palm is placed so that the primitive's grasp centre (`GRASP_CENTRE_PALM_M`, the point in
 the palm frame that the fingers close around) sits half the object's local thickness
 behind p, and translational and rotational noise are added. Two rules for the lumbrical
-("Edge-on lumbrical", docs/benchmark.md): the palm turns about its y-axis so that -n runs
-along the jaw's opening, which rises toward the fingers with the open thumb
+(docs/experiments/2026-12-19-edge-on-lumbrical.md): the palm turns about its y-axis so
+that -n runs along the jaw's opening, which rises toward the fingers with the open thumb
 (`APPROACH_TILT_RAD`), and it only targets points whose normal is not along the object's
 thinnest side (`SamplerConfig.edge_on_primitives`), so that the jaw spans that side.
 Single-view normals do not say which side of a surface is outside, so a fraction of the
@@ -19,8 +19,8 @@ mapping, so within limits).
 With `table_z` given, a sample whose pre-shape hand surface reaches below the table top
 (plus `table_clearance_m`) is rejected and drawn again.
 
-The sampler alone is the paper's "grasp sampler" baseline; the distill service also uses
-it to record demos in simulation.
+The sampler alone is the paper's "grasp sampler" baseline (`lensdff.planner.grasp.sample_only`);
+it also gives the optimiser its initial grasps.
 
 Frames: everything in the cloud's frame (called world here); the world z is up only for
 the table check. Palm frame conventions as in `lensdff.shared.hand` (x toward the object,
@@ -58,7 +58,8 @@ GRASP_CENTRE_PALM_M: dict[str, tuple[float, float, float]] = {
 }
 # Where the approach (-normal) points in the palm frame, as a turn about the palm y-axis
 # (0: along the palm x-axis). The lumbrical's jaw opens along the rising thumb, about 20
-# degrees up from the palm x-axis toward the fingers ("Edge-on lumbrical", docs/benchmark.md).
+# degrees up from the palm x-axis toward the fingers
+# (docs/experiments/2026-12-19-edge-on-lumbrical.md).
 APPROACH_TILT_RAD: dict[str, float] = {"lumbrical": float(np.deg2rad(20.0))}
 if set(GRASP_CENTRE_PALM_M) != set(PRIMITIVES):
     raise RuntimeError("GRASP_CENTRE_PALM_M must cover every primitive")
@@ -88,7 +89,8 @@ class SamplerConfig:
     hand_points: int = 512  # surface points used for the table check
     # Primitives whose jaw closes along the palm z-axis (fingers above, thumb below):
     # approached only at points whose normal is at most this |cos| from the object's
-    # thinnest side, so the thin side lies along z ("Edge-on lumbrical", docs/benchmark.md).
+    # thinnest side, so the thin side lies along z
+    # (docs/experiments/2026-12-19-edge-on-lumbrical.md).
     edge_on_primitives: tuple[str, ...] = ("lumbrical",)
     edge_on_max_thin_alignment: float = 0.5
 

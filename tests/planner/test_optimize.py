@@ -148,7 +148,7 @@ def test_energy_decreases_and_joints_stay_within_limits(can) -> None:
         assert np.all(grasp.joints_target >= JOINT_LOWER_RAD - 1e-9)
         assert np.all(grasp.joints_target <= JOINT_UPPER_RAD + 1e-9)
         assert np.all((grasp.command >= 0.0) & (grasp.command <= 1.0))
-        # A cylindrical grasp starts from the primitive's open shape (docs/benchmark.md).
+        # A cylindrical grasp starts from the primitive's open shape (docs/method.md).
         np.testing.assert_allclose(grasp.joints_pre, mapping.open_joints)
         R = grasp.T_world_palm[:3, :3]
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
