@@ -15,9 +15,9 @@ Frames, shapes, dtypes: clouds as in `views.py` (`points_world` (N, 3) float32 m
 `features` (N, D) float32 or float16 raw vision features); language features (D,)
 float32, any non-zero norm (backends give unit norm).
 
-Rank-one form (docs/method.md, "Rank-one fields"): every aligned feature is a scalar times one language
-vector, so an aligned field (`lensdff.shared.grasping.features.FeatureField`) holds
-`scalars` (N,) and one `direction` (D,), never an (N, D) matrix; `dense_features()`
+Rank-one form (docs/method.md, "Rank-one fields"): every aligned feature is a scalar times
+one language vector, so an aligned field (`lensdff.shared.grasping.features.FeatureField`)
+holds `scalars` (N,) and one `direction` (D,), never an (N, D) matrix; `dense_features()`
 expands it when needed.
 
 Modes (paper, Table "Ablation study on different alignment strategies"):
