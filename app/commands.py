@@ -374,8 +374,8 @@ def grasp_main(args: argparse.Namespace) -> int:
                 line += f"  held {results[rank].held_s:.2f} s"
             print(line)
         if args.render is not None and reply.grasps:
-            from lensdff.evaluator.render import render_grasp_png
+            from lensdff.app.figures import render_grasp_picture
 
-            render_grasp_png(scene, target, reply.grasps[0], args.render)
+            render_grasp_picture(client, scene, target, reply.grasps[0], args.render)
             print(f"wrote {args.render}")
     return 0

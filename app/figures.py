@@ -32,12 +32,17 @@ from lensdff.shared.messages import (
     DemoGetRequest,
     FieldReply,
     FieldRequest,
+    Grasp,
     ObserveReply,
     ObserveRequest,
     PerceiveReply,
     PerceiveRequest,
+    RenderReply,
+    RenderRequest,
     Scene,
 )
+from PIL import Image
+from tqdm import tqdm
 
 log = logging.getLogger(__name__)
 
@@ -255,8 +260,6 @@ def field_pictures(
 
     A target whose calls fail now (a service gone, a demo deleted) is left out with a
     warning: the pictures illustrate the run, they do not decide it."""
-    from tqdm import tqdm
-
     layout = result.picture_layout if layout is None else layout
     chosen = [
         o
@@ -277,3 +280,58 @@ def field_pictures(
             continue
         pictures.append(draw_target(fields, out_dir / name))
     return pictures
+
+
+def render_grasp_picture(
+    client: Client,
+    scene: Scene,
+    target: str,
+    grasp: Grasp,
+    path: Path,
+    width: int = 640,
+    height: int = 480,
+    timeout_s: float = 60.0,
+) -> Path:
+    """The evaluator's picture of `grasp` on `target` (fingers closed), saved as PNG."""
+    reply = client.request(
+        "evaluator",
+        "render",
+        RenderRequest(scene=scene, target=target, grasp=grasp, width=width, height=height),
+        timeout_s=timeout_s,
+    )
+    assert isinstance(reply, RenderReply)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(np.asarray(reply.rgb), mode="RGB").save(path, format="PNG")
+    return path
+
+
+def grasp_pictures(
+    client: Client,
+    result: BenchmarkResult,
+    out_dir: Path,
+    method: str = "lensdff",
+    layout: int | None = None,
+) -> list[Path]:
+    """A picture of each target's best grasp of `method` (fingers closed, rendered by the
+    evaluator) in `layout` (None: the run's first layout)."""
+    layout = result.picture_layout if layout is None else layout
+    chosen = [
+        o
+        for o in result.outcomes
+        if o.method == method
+        and o.layout == layout
+        and o.best_grasp
+        and o.scene_seed in result.scenes
+    ]
+    paths = []
+    for outcome in tqdm(chosen, desc="grasp pictures", unit="picture"):
+        fields = dict(outcome.best_grasp)  # type: ignore[arg-type]
+        for name in ("T_world_palm", "joints_pre_rad", "joints_target_rad"):
+            fields[name] = np.asarray(fields[name], dtype=np.float64)
+        grasp = Grasp.model_validate(fields)
+        name = picture_name("grasp", outcome.scene_seed, outcome.target)
+        scene = result.scenes[outcome.scene_seed]
+        paths.append(
+            render_grasp_picture(client, scene, outcome.target, grasp, out_dir / name, 480, 360)
+        )
+    return paths

@@ -32,7 +32,7 @@ from lensdff.app.bench import (
     run_benchmark,
 )
 from lensdff.app.failures import DemoFailures, failure_key
-from lensdff.app.figures import field_pictures
+from lensdff.app.figures import field_pictures, grasp_pictures
 from lensdff.app.plan import (
     TEST_SCENES,
     DemoScene,
@@ -46,7 +46,7 @@ from lensdff.app.record import (
     record_demo,
     scene_of,
 )
-from lensdff.app.report import grasp_pictures, success_table, write_report
+from lensdff.app.report import success_table, write_report
 from lensdff.app.stack import LocalStack, default_run_dir, free_port, port_in_use
 from lensdff.app.validation import (
     VALIDATION_LAYOUTS,
@@ -331,15 +331,16 @@ def run(args: argparse.Namespace, *, main_job: bool) -> int:
     layouts = args.layouts or (FULL_LAYOUTS if args.full else (0,))
     draw = "lensdff" in methods and not getattr(args, "no_pictures", False)
     fields: list[Path] = []
+    pictures: list[Path] = []
     with pipeline_client(args, keep_stack=getattr(args, "keep_stack", False)) as client:
         for note in ensure_demos(client, full=args.full, retry_failed=args.retry_demos):
             print(note, flush=True)
         if args.full:
             print(ensure_validation(client), flush=True)
         result = benchmark(client, methods, layouts, args.grasps, targets)
-        if draw:  # the fields are asked of the services, so while the stack is up
+        if draw:  # the pictures are asked of the services, so while the stack is up
             fields = field_pictures(client, result, args.out)
-    pictures = grasp_pictures(result, args.out) if draw else []
+            pictures = grasp_pictures(client, result, args.out)
     report = write_report(result, args.out, pictures, fields, command=_command_line())
     if args.json is not None:
         result.write_json(args.json)

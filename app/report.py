@@ -14,7 +14,6 @@ from collections.abc import Sequence
 from itertools import pairwise
 from pathlib import Path
 
-import numpy as np
 from lensdff.app.bench import BUCKETS, BenchmarkResult
 
 
@@ -197,36 +196,6 @@ def target_chart(result: BenchmarkResult, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
-
-
-def grasp_pictures(
-    result: BenchmarkResult, out_dir: Path, method: str = "lensdff", layout: int | None = None
-) -> list[Path]:
-    """A picture of each target's best grasp of `method` (fingers closed, PyBullet) in
-    `layout` (None: the run's first layout)."""
-    from lensdff.evaluator.render import render_grasp_png
-    from lensdff.shared.messages import Grasp
-    from tqdm import tqdm
-
-    layout = result.picture_layout if layout is None else layout
-    chosen = [
-        o
-        for o in result.outcomes
-        if o.method == method
-        and o.layout == layout
-        and o.best_grasp
-        and o.scene_seed in result.scenes
-    ]
-    paths = []
-    for outcome in tqdm(chosen, desc="grasp pictures", unit="picture"):
-        fields = dict(outcome.best_grasp)  # type: ignore[arg-type]
-        for name in ("T_world_palm", "joints_pre_rad", "joints_target_rad"):
-            fields[name] = np.asarray(fields[name], dtype=np.float64)
-        grasp = Grasp.model_validate(fields)
-        name = picture_name("grasp", outcome.scene_seed, outcome.target)
-        scene = result.scenes[outcome.scene_seed]
-        paths.append(render_grasp_png(scene, outcome.target, grasp, out_dir / name, 480, 360))
-    return paths
 
 
 # The paper's held > 3 s as fractions (from `PAPER_ROWS`) and this project's targets.

@@ -6,6 +6,7 @@ import json
 import os
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ from lensdff.app.main_job import summary_line
 from lensdff.app.plan import DEMO_OBJECTS, TEST_OBJECTS, TEST_SCENES
 from lensdff.app.report import write_report
 from lensdff.app.tune import ValidationOutcome, best_tau, success_curve
-from lensdff.distill.service import read_tau_file, write_tau_file
+from lensdff.distill.store import read_tau_file, write_tau_file
 from lensdff.shared.errors import BadRequestError
 
 
@@ -154,8 +155,22 @@ def test_benchmark_objects_are_disjoint_and_in_the_library() -> None:
         assert name in library
 
 
+class RenderingClient:
+    """Serves the evaluator's `render` verb in process, with the evaluator's renderer."""
+
+    def request(self, service: str, verb: str, message: Any, timeout_s: float = 10.0) -> Any:
+        from lensdff.evaluator.render import render_grasp
+        from lensdff.shared.messages import RenderReply
+
+        assert (service, verb) == ("evaluator", "render")
+        rgb = render_grasp(
+            message.scene, message.target, message.grasp, message.width, message.height
+        )
+        return RenderReply(rgb=rgb)
+
+
 def test_grasp_pictures_are_written_for_the_best_grasps(tmp_path: Path) -> None:
-    from lensdff.app.report import grasp_pictures
+    from lensdff.app.figures import grasp_pictures
     from lensdff.evaluator.render import example_wrap
     from lensdff.shared.sim.scene import make_scene
 
@@ -166,7 +181,7 @@ def test_grasp_pictures_are_written_for_the_best_grasps(tmp_path: Path) -> None:
     outcome.best_grasp = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in grasp.items()}
     json.dumps(outcome.best_grasp)  # what benchmark.json stores must be JSON
     result = BenchmarkResult([outcome], [0], 1, 1.0, scenes={scene.seed: scene})
-    (picture,) = grasp_pictures(result, tmp_path)
+    (picture,) = grasp_pictures(RenderingClient(), result, tmp_path)  # type: ignore[arg-type]
     assert picture.exists() and picture.stat().st_size > 5000
     assert "grasp-3-soup_can" in write_report(result, tmp_path, [picture]).read_text()
     assert 'src="grasp-3-soup_can.png"' in (tmp_path / "index.html").read_text()
@@ -174,7 +189,7 @@ def test_grasp_pictures_are_written_for_the_best_grasps(tmp_path: Path) -> None:
 
 def test_grasp_pictures_show_the_first_layout_of_a_run_without_layout_0(tmp_path: Path) -> None:
     # `--layouts 300-302` has no layout 0: the pictures are of layout 300, not absent.
-    from lensdff.app.report import grasp_pictures
+    from lensdff.app.figures import grasp_pictures
     from lensdff.evaluator.render import example_wrap
     from lensdff.shared.sim.scene import make_scene
 
@@ -190,7 +205,7 @@ def test_grasp_pictures_show_the_first_layout_of_a_run_without_layout_0(tmp_path
         outcomes.append(outcome)
     result = BenchmarkResult(outcomes, [300, 301], 1, 1.0, scenes=scenes)
     assert result.picture_layout == 300
-    (picture,) = grasp_pictures(result, tmp_path)
+    (picture,) = grasp_pictures(RenderingClient(), result, tmp_path)  # type: ignore[arg-type]
     assert picture.name == "grasp-5-soup_can.png"
 
 

@@ -209,9 +209,9 @@ def test_grasp_names_perception_when_it_is_down(private_stack: LocalStack) -> No
 
 def test_benchmark_runs_a_scene_and_writes_the_report(client: Client, tmp_path) -> None:  # type: ignore[no-untyped-def]
     from lensdff.app.bench import run_benchmark
-    from lensdff.app.figures import field_pictures
+    from lensdff.app.figures import field_pictures, grasp_pictures
     from lensdff.app.plan import TEST_SCENES
-    from lensdff.app.report import grasp_pictures, write_report
+    from lensdff.app.report import write_report
 
     # Needs the cylindrical demo recorded above; a target whose primitive has no demo comes
     # back as a typed not_found outcome, the others as evaluated grasps.
@@ -223,7 +223,7 @@ def test_benchmark_runs_a_scene_and_writes_the_report(client: Client, tmp_path) 
     for outcome in result.outcomes:
         assert (outcome.error is None) == (len(outcome.held_s) == 2)
         assert outcome.error is None or outcome.error.startswith("not_found")
-    pictures = grasp_pictures(result, tmp_path)
+    pictures = grasp_pictures(client, result, tmp_path)
     fields = field_pictures(client, result, tmp_path)
     assert 1 <= len(fields) <= 3 and all(p.stat().st_size > 20_000 for p in fields)
     report = write_report(result, tmp_path, pictures, fields, command="lensdff run").read_text()
