@@ -6,14 +6,17 @@ path (`segment`: table plane, DBSCAN clusters, crop features, prompt scoring) pi
 cluster; a hit is IoU >= 0.5 with the target's ground-truth mask (the simulator's labels,
 used for scoring only). A `not_found` counts as a miss.
 
+The trials are those of the one perception evaluation
+(`lensdff.perception.evaluation.evaluate_perception` with `SegmentSelection`):
+
 - named: "the {name}", "a {colour} {name}"; paraphrase: held-out paraphrases never used in
-  training (`lensdff.perception.training.HELD_OUT_PARAPHRASES`); absent: "the {name}" for
+  training (`lensdff.perception.evaluation.HELD_OUT_PARAPHRASES`); absent: "the {name}" for
   every library category not in the scene, where the right answer is `not_found`;
 - the library category check (`CategoryCheck`, on by default for this backend) is applied
   as the service applies it; a prompt it refuses would have been accepted by the
   threshold alone, so the figures without it are counted in the same pass;
 - part awareness: held-out mugs and hammers, handle pixels vs the other part's pixels
-  (`training.evaluate_backend`);
+  (`lensdff.perception.evaluation.part_awareness`);
 - speed: median per view of segmentation + features (the `segment` call), per stage.
 
     python benchmarks/perception.py [--scenes 30]
@@ -28,35 +31,19 @@ import argparse
 import statistics
 import sys
 
-import numpy as np
 import torch
 from lensdff.perception.config import DEFAULT_THRESHOLDS
 from lensdff.perception.embedded import load_embedded_backend
-from lensdff.perception.segment import segment
-from lensdff.perception.service import library_category_check
-from lensdff.perception.training import (
+from lensdff.perception.evaluation import (
+    PROMPT_KINDS,
     TRAINING_SEED_MIN,
-    article,
-    evaluate_backend,
-    held_out_prompts,
+    SegmentSelection,
+    evaluate_perception,
+    held_out_prompt_set,
 )
-from lensdff.shared.errors import NotFoundError
-from lensdff.shared.sim.camera import (
-    render_ground_truth_mask,
-    render_observation,
-    test_views,
-)
-from lensdff.shared.sim.objects import default_library
-from lensdff.shared.sim.scene import SceneError, build_world, direct_client, make_scene
-from tqdm import tqdm
+from lensdff.perception.select import library_category_check
 
-IOU_HIT = 0.5
 PART_SEEDS = range(50001, 50021)
-
-
-def iou(a: np.ndarray, b: np.ndarray) -> float:
-    union = np.logical_or(a, b).sum()
-    return float(np.logical_and(a, b).sum() / union) if union else 0.0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -74,68 +61,28 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     backend = load_embedded_backend()
     threshold = args.threshold
-    library = default_library()
     check = None if args.no_category_check else library_category_check(backend)
-    hits: dict[str, list[bool]] = {"named": [], "paraphrase": [], "absent": []}
-    not_found = {"named": 0, "paraphrase": 0, "absent": 0}
-    refused_by_check = {"named": 0, "paraphrase": 0, "absent": 0}
-    view_ms: list[float] = []
+    evaluation = evaluate_perception(
+        backend,
+        range(1, args.scenes + 1),
+        PART_SEEDS,
+        selection=SegmentSelection(threshold=threshold, category_check=check),
+        prompts=held_out_prompt_set(PROMPT_KINDS),
+    )
+    hits = {kind: [t.hit for t in evaluation.of(kind)] for kind in PROMPT_KINDS}
+    not_found = {kind: evaluation.not_found(kind) for kind in PROMPT_KINDS}
+    refused_by_check = {kind: evaluation.refused_by_check(kind) for kind in PROMPT_KINDS}
+    # Speed: the first named prompt of each view ("the {name}"), found.
+    timed = [
+        t.timings_s for t in evaluation.of("named") if t.prompt.startswith("the ") and t.timings_s
+    ]
+    view_ms = [1000 * timings["total"] for timings in timed]
     stages: dict[str, list[float]] = {}
-    for seed in tqdm(range(1, args.scenes + 1), desc="held-out scenes", unit="scene"):
-        try:
-            scene = make_scene(seed, n_objects=3)
-        except SceneError:
-            continue
-        with direct_client() as client_id:
-            build_world(scene, client_id)
-            for target in scene.objects:
-                T_world_camera = test_views(scene, target.name)[0]
-                view = render_observation(client_id, T_world_camera)
-                truth = render_ground_truth_mask(client_id, T_world_camera).mask(target.name)
-                if truth.sum() < 300:
-                    continue  # not really in view
-                colour = library.build(target.category, target.seed).colour_word
-                prompts = {
-                    "named": [
-                        f"the {target.category}",
-                        f"{article(colour)} {colour} {target.category}",
-                    ],
-                    "paraphrase": held_out_prompts(target.category, colour),
-                    "absent": [
-                        f"the {name}"
-                        for name in library.names()
-                        if name not in {item.category for item in scene.objects}
-                    ],
-                }
-                for kind, texts in prompts.items():
-                    for text, feature in zip(texts, backend.encode_text(texts), strict=True):
-                        try:
-                            found = segment(
-                                view.rgb,
-                                view.depth_m,
-                                view.K,
-                                view.T_world_camera,
-                                feature,
-                                backend,
-                                threshold=threshold,
-                                category_check=check,
-                            )
-                        except NotFoundError as error:
-                            hits[kind].append(False)
-                            not_found[kind] += 1
-                            refused_by_check[kind] += "looks_like" in error.details
-                            continue
-                        if kind == "absent":  # here a hit is an accepted wrong object
-                            hits[kind].append(True)
-                            continue
-                        hits[kind].append(iou(found.mask, truth) >= IOU_HIT)
-                        if kind == "named" and text.startswith("the "):
-                            view_ms.append(1000 * found.timings_s["total"])
-                            for stage, seconds in found.timings_s.items():
-                                stages.setdefault(stage, []).append(1000 * seconds)
-    parts = evaluate_backend(backend, [], PART_SEEDS, show_progress=True)
-    named = float(np.mean(hits["named"])) if hits["named"] else 0.0
-    paraphrase = float(np.mean(hits["paraphrase"])) if hits["paraphrase"] else 0.0
+    for timings in timed:
+        for stage, seconds in timings.items():
+            stages.setdefault(stage, []).append(1000 * seconds)
+    named = evaluation.rate("named")
+    paraphrase = evaluation.rate("paraphrase")
     print(
         f"named-prompt selection:      {100 * named:.1f} % of {len(hits['named'])} prompts "
         f"({not_found['named']} not found at threshold {threshold})"
@@ -144,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         f"paraphrase selection:        {100 * paraphrase:.1f} % of {len(hits['paraphrase'])} "
         f"({not_found['paraphrase']} not found)"
     )
-    absent = float(np.mean(hits["absent"])) if hits["absent"] else 0.0
+    absent = evaluation.rate("absent")
     absent_no_check = (
         (sum(hits["absent"]) + refused_by_check["absent"]) / len(hits["absent"])
         if hits["absent"]
@@ -160,8 +107,8 @@ def main(argv: list[str] | None = None) -> int:
         + ("" if check is not None else " (check off)")
     )
     print(
-        f"part awareness:              {100 * parts['part_handle']:.1f} % of "
-        f"{parts['part_trials']} objects {parts['part_by_category']}"
+        f"part awareness:              {100 * evaluation.part_rate:.1f} % of "
+        f"{evaluation.part_trials} objects {evaluation.part_by_category()}"
     )
     print(
         "median ms per stage: "
@@ -171,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"absent_accepted={absent:.3f} absent_accepted_no_check={absent_no_check:.3f}")
     print(
         f"select_acc_named={named:.3f} select_acc_paraphrase={paraphrase:.3f} "
-        f"part_acc={parts['part_handle']:.3f} view_ms_median={median_ms:.1f}"
+        f"part_acc={evaluation.part_rate:.3f} view_ms_median={median_ms:.1f}"
     )
     return 0
 

@@ -37,8 +37,8 @@ from lensdff.perception.embedded import (
     load_embedded_backend,
     load_text_model,
 )
+from lensdff.perception.evaluation import TRAINING_SEED_MIN
 from lensdff.perception.segment import segment
-from lensdff.perception.training import TRAINING_SEED_MIN
 from lensdff.shared.messages import Observation
 from lensdff.shared.sim import (
     build_world,

@@ -2,7 +2,7 @@
 
 Verbs (contracts in `lensdff.shared.verbs`):
 - `embed_text`: prompts -> unit language features (plain JSON request works).
-- `observe`: one view + prompt -> the prompted object's cloud with raw per-point vision
+- `perceive`: one view + prompt -> the prompted object's cloud with raw per-point vision
   features (float16 on the wire), its mask and box, the prompt's language feature, the
   score of every candidate and the time per stage; `not_found` (with the best score) when
   no object in the view matches the prompt well enough (or, with the category check, the
@@ -13,23 +13,17 @@ from __future__ import annotations
 
 import argparse
 import logging
-import re
 import sys
 import threading
 import time
 from collections.abc import Sequence
-from functools import cache
 
 import numpy as np
-from lensdff.perception.backend import VisionLanguageBackend, load_backend, normalize
-from lensdff.perception.config import (
-    CATEGORY_MIN_AGREEMENT,
-    CATEGORY_TEXT_TEMPERATURE,
-    CATEGORY_VISION_TEMPERATURE,
-    PerceptionConfig,
-    add_perception_arguments,
-)
-from lensdff.perception.segment import CategoryCheck, make_segmenter, segment
+from lensdff.perception.backend import VisionLanguageBackend, load_backend
+from lensdff.perception.config import PerceptionConfig, add_perception_arguments
+from lensdff.perception.geometric import make_segmenter
+from lensdff.perception.segment import segment
+from lensdff.perception.select import library_category_check, library_part_names, names_a_part
 from lensdff.shared.config import RuntimeSettings
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.messages import (
@@ -40,7 +34,6 @@ from lensdff.shared.messages import (
     TextRequest,
 )
 from lensdff.shared.runtime import Service, run_service
-from lensdff.shared.sim.objects import default_library
 
 log = logging.getLogger(__name__)
 
@@ -52,53 +45,13 @@ def check_prompt(prompt: str) -> str:
     return text
 
 
-def library_part_names() -> frozenset[str]:
-    """The named parts of the library's objects that have more than one ("handle",
-    "ear cups"; user catalogues in `LENSDFF_OBJECT_CATALOGUES` included)."""
-    library = default_library()
-    names: set[str] = set()
-    for name in library.names():
-        parts = library.build(name).part_names
-        if len(parts) > 1:
-            names.update(part.lower() for part in parts)
-    return frozenset(names)
-
-
-@cache
-def _part_of_pattern(part_names: frozenset[str]) -> re.Pattern[str]:
-    """One pattern for "<any of part_names> of", built once per set of names."""
-    alternatives = "|".join(re.escape(part) for part in sorted(part_names, key=len, reverse=True))
-    return re.compile(rf"\b(?:{alternatives}) of\b")
-
-
-def names_a_part(prompt: str, part_names: frozenset[str]) -> bool:
-    """Whether `prompt` names a part of an object ("the handle of the drill"): one of
-    `part_names` followed by "of". "A bottle of mustard" names an object."""
-    if not part_names:
-        return False
-    text = " ".join(prompt.lower().split())
-    return _part_of_pattern(part_names).search(text) is not None
-
-
-def library_category_check(backend: VisionLanguageBackend) -> CategoryCheck:
-    """The category check against every name of the object library (user catalogues in
-    `LENSDFF_OBJECT_CATALOGUES` included), with the measured defaults."""
-    names = tuple(default_library().names())
-    return CategoryCheck(
-        names=names,
-        captions=normalize(backend.encode_text([f"a {name}" for name in names])),
-        text_temperature=CATEGORY_TEXT_TEMPERATURE,
-        vision_temperature=CATEGORY_VISION_TEMPERATURE,
-        min_agreement=CATEGORY_MIN_AGREEMENT,
-    )
-
-
 class PerceptionService(Service):
     name = "perception"
 
     def __init__(self, settings: RuntimeSettings, config: PerceptionConfig | None = None) -> None:
-        super().__init__(settings)
+        # Settings first: a bad value stops the process before any model loads.
         self.config = config or PerceptionConfig.from_env()
+        super().__init__(settings)
         started = time.perf_counter()
         self.backend: VisionLanguageBackend = load_backend(
             self.config.backend, self.config.weights, self.config.device
@@ -117,7 +70,7 @@ class PerceptionService(Service):
             time.perf_counter() - started,
         )
         self.serve("embed_text", self.embed_text)
-        self.serve("perceive", self.observe)
+        self.serve("perceive", self.perceive)
 
     @classmethod
     def from_args(cls, settings: RuntimeSettings, args: argparse.Namespace) -> PerceptionService:
@@ -142,7 +95,7 @@ class PerceptionService(Service):
             features = self.backend.encode_text(prompts)
         return TextFeatures(backend=self.backend.name, features=features.astype(np.float32))
 
-    def observe(self, request: PerceiveRequest) -> PerceiveReply:
+    def perceive(self, request: PerceiveRequest) -> PerceiveReply:
         prompt = check_prompt(request.prompt)
         view = request.observation
         started = time.perf_counter()
@@ -156,7 +109,7 @@ class PerceptionService(Service):
                 view.T_world_camera,
                 language,
                 self.backend,
-                threshold=self.config.select_threshold,
+                threshold=self.config.threshold,
                 segmenter=self.segmenter,
                 voxel_size_m=request.voxel_m,
                 category_check=self.category_check,

@@ -18,13 +18,13 @@ from lensdff.perception.embedded import (
     read_weights,
     square_crop_region,
 )
-from lensdff.perception.training import (
+from lensdff.perception.evaluation import (
     HELD_OUT_PARAPHRASES,
     TRAINING_SEED_MIN,
-    build_caption_bank,
-    evaluate_backend,
+    evaluate_perception,
     held_out_prompts,
 )
+from lensdff.perception.training.captions import build_caption_bank
 from lensdff.shared.errors import BadRequestError, LensdffError, UnavailableError
 from lensdff.shared.sim import (
     build_world,
@@ -210,7 +210,7 @@ def test_held_out_paraphrases_never_appear_in_training() -> None:
 # ---- held-out skill of the shipped weights -------------------------------------------------
 def test_shipped_weights_pick_the_named_object_and_its_handle(backend: EmbeddedBackend) -> None:
     """A small held-out check with the issue's thresholds (the model card has the full one)."""
-    metrics = evaluate_backend(backend, [11, 12, 13], [50_101], show_progress=False)
+    metrics = evaluate_perception(backend, [11, 12, 13], [50_101], show_progress=False).metrics()
     assert metrics["named_trials"] >= 12
     assert metrics["named_selection"] >= 0.9, metrics["failures"]
     assert metrics["paraphrase_selection"] >= 0.75, metrics["failures"]

@@ -10,9 +10,10 @@ from lensdff.app.bench import layout_seed
 from lensdff.app.plan import TEST_SCENES
 from lensdff.perception.config import DEFAULT_THRESHOLDS
 from lensdff.perception.embedded import load_embedded_backend
-from lensdff.perception.segment import DEFAULT_CONFIG, segment
-from lensdff.perception.service import library_category_check
-from lensdff.shared.errors import NotFoundError
+from lensdff.perception.evaluation import SegmentSelection, evaluate_perception
+from lensdff.perception.segment import segment
+from lensdff.perception.select import library_category_check
+from lensdff.perception.tunables import DEFAULT_CONFIG
 from lensdff.shared.sim.camera import render_ground_truth_mask, render_observation, test_views
 from lensdff.shared.sim.scene import build_world, direct_client, make_scene
 
@@ -61,30 +62,21 @@ def test_an_object_split_at_a_depth_jump_is_merged_back(backend, category_check,
 
 
 def test_named_objects_are_found_in_held_out_views(backend) -> None:  # type: ignore[no-untyped-def]
-    hits, total = 0, 0
-    for seed in (3, 4, 5):
-        scene = make_scene(seed, n_objects=3)
-        for target in scene.objects:
-            _, view, truth = _view(seed, target.name)
-            if truth.sum() < 300:
-                continue
-            feature = backend.encode_text([f"the {target.category}"])[0]
-            total += 1
-            try:
-                found = segment(
-                    view.rgb,
-                    view.depth_m,
-                    view.K,
-                    view.T_world_camera,
-                    feature,
-                    backend,
-                    threshold=DEFAULT_THRESHOLDS["embedded"],
-                    voxel_size_m=0.003,
-                )
-            except NotFoundError:
-                continue
-            hits += _iou(found.mask, truth) >= 0.5
-            assert found.features.shape == (len(found.points_world), backend.feature_dim)
+    def the_category(seed, scene, target, category, colour):  # type: ignore[no-untyped-def]
+        return {"named": [f"the {category}"]}
+
+    evaluation = evaluate_perception(
+        backend,
+        (3, 4, 5),
+        selection=SegmentSelection(threshold=DEFAULT_THRESHOLDS["embedded"], voxel_size_m=0.003),
+        prompts=the_category,
+        show_progress=False,
+    )
+    trials = evaluation.of("named")
+    hits, total = sum(t.hit for t in trials), len(trials)
+    for trial in trials:
+        if not trial.not_found:
+            assert trial.feature_shape == (trial.n_points, backend.feature_dim)
     assert total >= 6 and hits / total >= 0.75
 
 
@@ -96,39 +88,29 @@ def test_the_category_check_refuses_absent_objects_and_keeps_present_ones(
     default for the embedded backend, refuses most, and finds every present object the
     threshold alone finds."""
     check = category_check
-    present_hits = {"off": 0, "on": 0}
-    absent_accepted = {"off": 0, "on": 0}
-    absent_total = 0
-    for seed in (3, 4, 5):
-        scene = make_scene(seed, n_objects=3)
+
+    def present_and_absent(seed, scene, target, category, colour):  # type: ignore[no-untyped-def]
         in_scene = {item.category for item in scene.objects}
         absent = [f"the {name}" for name in check.names if name not in in_scene][seed % 3 :: 3]
-        for target in scene.objects:
-            _, view, truth = _view(seed, target.name)
-            if truth.sum() < 300:
-                continue
-            arrays = (view.rgb, view.depth_m, view.K, view.T_world_camera)
-            prompts = [f"the {target.category}", *absent]
-            features = backend.encode_text(prompts)
-            absent_total += len(absent)
-            for mode, category_check in (("off", None), ("on", check)):
-                for i, feature in enumerate(features):
-                    try:
-                        found = segment(
-                            *arrays,
-                            feature,
-                            backend,
-                            threshold=DEFAULT_THRESHOLDS["embedded"],
-                            category_check=category_check,
-                        )
-                    except NotFoundError as error:
-                        if category_check is not None and "looks like" in error.message:
-                            assert error.details["looks_like"] in check.names
-                        continue
-                    if i == 0:
-                        present_hits[mode] += _iou(found.mask, truth) >= 0.5
-                    else:
-                        absent_accepted[mode] += 1
+        return {"named": [f"the {category}"], "absent": absent}
+
+    present_hits, absent_accepted = {}, {}
+    for mode, checked in (("off", None), ("on", check)):
+        evaluation = evaluate_perception(
+            backend,
+            (3, 4, 5),
+            selection=SegmentSelection(
+                threshold=DEFAULT_THRESHOLDS["embedded"], category_check=checked
+            ),
+            prompts=present_and_absent,
+            show_progress=False,
+        )
+        present_hits[mode] = sum(t.hit for t in evaluation.of("named"))
+        absent_accepted[mode] = sum(t.hit for t in evaluation.of("absent"))
+        absent_total = len(evaluation.of("absent"))
+        for trial in evaluation.trials:
+            if checked is not None and trial.looks_like is not None:
+                assert trial.looks_like in check.names
     assert present_hits["on"] == present_hits["off"] >= 6
     assert absent_accepted["on"] <= 0.6 * absent_accepted["off"]
     assert absent_accepted["on"] / absent_total <= 0.3

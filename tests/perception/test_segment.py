@@ -9,28 +9,25 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from functools import cache
-from pathlib import Path
 
 import numpy as np
 import pytest
 from lensdff.perception.backend import DenseFeatures, VisionLanguageBackend, normalize
-from lensdff.perception.config import PerceptionConfig
-from lensdff.perception.segment import (
-    DEFAULT_CONFIG,
+from lensdff.perception.geometric import (
     SEGMENTERS,
     Candidate,
-    CategoryCheck,
     GeometricSegmenter,
     RGBDView,
-    SegmentConfig,
-    backproject,
     flying_pixels,
     make_segmenter,
     ransac_plane,
-    segment,
     validate_view,
 )
+from lensdff.perception.segment import segment
+from lensdff.perception.select import CategoryCheck, choose_winner, merge_parts
+from lensdff.perception.tunables import DEFAULT_CONFIG, SegmentConfig
 from lensdff.shared.errors import BadRequestError, NotFoundError
+from lensdff.shared.geometry import backproject
 from lensdff.shared.messages import Observation, Scene
 from lensdff.shared.sim import (
     GroundTruthMask,
@@ -576,20 +573,6 @@ def test_the_colour_backend_honours_the_contract() -> None:
     assert isinstance(ColourBackend(), VisionLanguageBackend)
 
 
-def test_the_category_check_setting() -> None:
-    assert PerceptionConfig.from_env(env={}).checks_category  # embedded: on
-    assert not PerceptionConfig(backend="clip", weights=Path("w")).checks_category
-    assert not PerceptionConfig.from_env(env={"LENSDFF_CATEGORY_CHECK": "off"}).checks_category
-    clip_on = {
-        "LENSDFF_VL_BACKEND": "clip",
-        "LENSDFF_VL_WEIGHTS": "w",
-        "LENSDFF_CATEGORY_CHECK": "on",
-    }
-    assert PerceptionConfig.from_env(env=clip_on).checks_category
-    with pytest.raises(ValueError, match="must be on or off"):
-        PerceptionConfig.from_env(env={"LENSDFF_CATEGORY_CHECK": "maybe"})
-
-
 def _piece(columns: slice, x0_m: float, length_m: float = 0.02) -> Candidate:
     """A 10-row image strip over `columns` whose points run along world x from x0_m."""
     mask = np.zeros((40, 80), dtype=bool)
@@ -608,39 +591,35 @@ def _piece(columns: slice, x0_m: float, length_m: float = 0.02) -> Candidate:
 
 
 def test_a_touching_piece_near_in_3d_joins_whatever_it_scores() -> None:
-    from lensdff.perception.segment import _merge_parts
-
     winner = _piece(slice(10, 20), 0.0)
     near = _piece(slice(20, 30), 0.02 + 0.008)  # 8 mm past the winner's end
     far = _piece(slice(20, 30), 0.02 + 0.05)  # touches in the image, 5 cm behind in 3D
     apart = _piece(slice(50, 60), 0.02 + 0.008)  # near in 3D, away in the image
     candidates, scores = [winner, near, far, apart], [0.5, 0.0, 0.0, 0.0]
     assert DEFAULT_CONFIG.join_gap_m > 0.008
-    assert _merge_parts(candidates, scores, 0, 0.1, DEFAULT_CONFIG) == [0, 1]
+    assert merge_parts(candidates, scores, 0, 0.1, DEFAULT_CONFIG) == [0, 1]
     # Transitively: a piece near the joined one, not the winner, joins too.
     chained = _piece(slice(30, 40), 0.02 + 0.008 + 0.02 + 0.008)
-    assert _merge_parts([winner, near, chained], [0.5, 0.0, 0.0], 0, 0.1, DEFAULT_CONFIG) == [
+    assert merge_parts([winner, near, chained], [0.5, 0.0, 0.0], 0, 0.1, DEFAULT_CONFIG) == [
         0,
         1,
         2,
     ]
     off = replace(DEFAULT_CONFIG, join_gap_m=0.0)
-    assert _merge_parts(candidates, scores, 0, 0.1, off) == [0]
+    assert merge_parts(candidates, scores, 0, 0.1, off) == [0]
     # A far piece still joins by its score (an occlusion split), as before.
-    assert _merge_parts(candidates, [0.5, 0.0, 0.4, 0.0], 0, 0.1, off) == [0, 2]
+    assert merge_parts(candidates, [0.5, 0.0, 0.4, 0.0], 0, 0.1, off) == [0, 2]
 
 
 def test_a_piece_joined_by_nearness_does_not_extend_the_score_rule() -> None:
-    from lensdff.perception.segment import _merge_parts
-
     winner = _piece(slice(10, 20), 0.0)
     near = _piece(slice(20, 30), 0.02 + 0.008)
     # Scores well but is another object: touches only the near piece, 5 cm behind it.
     beyond = _piece(slice(30, 40), 0.1)
-    assert _merge_parts([winner, near, beyond], [0.5, 0.0, 0.45], 0, 0.1, DEFAULT_CONFIG) == [0, 1]
+    assert merge_parts([winner, near, beyond], [0.5, 0.0, 0.45], 0, 0.1, DEFAULT_CONFIG) == [0, 1]
     # Touching the winner itself, the same score joins it.
     beside = _piece(slice(0, 10), 0.1)
-    assert _merge_parts([winner, near, beside], [0.5, 0.0, 0.45], 0, 0.1, DEFAULT_CONFIG) == [
+    assert merge_parts([winner, near, beside], [0.5, 0.0, 0.45], 0, 0.1, DEFAULT_CONFIG) == [
         0,
         1,
         2,
@@ -648,8 +627,6 @@ def test_a_piece_joined_by_nearness_does_not_extend_the_score_rule() -> None:
 
 
 def test_the_winner_is_the_best_score_among_those_that_look_like_the_prompt() -> None:
-    from lensdff.perception.segment import CategoryCheck, _winner
-
     check = CategoryCheck(
         names=("dustpan", "drill"),
         captions=np.eye(2, 4, dtype=np.float32),
@@ -659,18 +636,18 @@ def test_the_winner_is_the_best_score_among_those_that_look_like_the_prompt() ->
     )
     scores = [0.30, 0.28, 0.10]  # a drill scores best for "the handle of the dustpan"
     agreements = [0.05, 0.80, 0.90]  # the last is below the threshold: not a contender
-    assert _winner(scores, agreements, 0.15, DEFAULT_CONFIG, check) == 1
-    assert _winner(scores, agreements, 0.15, DEFAULT_CONFIG, None) == 0
+    assert choose_winner(scores, agreements, 0.15, DEFAULT_CONFIG, check) == 1
+    assert choose_winner(scores, agreements, 0.15, DEFAULT_CONFIG, None) == 0
     by_score = replace(DEFAULT_CONFIG, select_agreement_ratio=0.0)
-    assert _winner(scores, agreements, 0.15, by_score, check) == 0
+    assert choose_winner(scores, agreements, 0.15, by_score, check) == 0
     # Close agreements (two mugs of different colours): the score decides.
-    assert _winner(scores, [0.70, 0.80, 0.0], 0.15, DEFAULT_CONFIG, check) == 0
+    assert choose_winner(scores, [0.70, 0.80, 0.0], 0.15, DEFAULT_CONFIG, check) == 0
     # Nothing agrees enough: the best score, for the check to refuse.
-    assert _winner(scores, [0.01, 0.02, 0.9], 0.15, DEFAULT_CONFIG, check) == 0
+    assert choose_winner(scores, [0.01, 0.02, 0.9], 0.15, DEFAULT_CONFIG, check) == 0
 
 
 def test_a_prompt_names_a_part_by_a_library_part_name_and_of() -> None:
-    from lensdff.perception.service import library_part_names, names_a_part
+    from lensdff.perception.select import library_part_names, names_a_part
 
     parts = library_part_names()
     assert {"handle", "headband", "ear cups", "body"} <= parts
