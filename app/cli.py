@@ -6,7 +6,6 @@ import argparse
 import json
 import signal
 import statistics
-import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -14,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 from lensdff.app.stack import LocalStack, default_run_dir, stack_env
+from lensdff.app.tools import OFFLINE_TOOLS, run_offline_tool
 from lensdff.shared import __version__
 from lensdff.shared.client import Client
 from lensdff.shared.config import (
@@ -103,19 +103,6 @@ def build_parser() -> argparse.ArgumentParser:
     commands.add_parser("train-vision", help="train the embedded vision model (see --help)")
     commands.add_parser("render-grasp", help="picture of a hand grasping an object (PNG)")
     return parser
-
-
-# Offline tools that belong to a service (they use its internals, not its verbs): the command
-# line runs them as a process of their own, `python -m <module>`, with the same flags.
-OFFLINE_TOOLS = {
-    "train-vision": "lensdff.perception.training",
-    "render-grasp": "lensdff.evaluator.render",
-}
-
-
-def run_offline_tool(module: str, argv: Sequence[str]) -> int:
-    """Run a service's offline tool as a child process; its exit status is ours."""
-    return subprocess.run([sys.executable, "-m", module, *argv], check=False).returncode
 
 
 def main(argv: Sequence[str] | None = None) -> int:

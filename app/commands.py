@@ -29,6 +29,7 @@ from lensdff.app.record import (
     record_demo,
     scene_of,
 )
+from lensdff.app.tools import DEMO_STORE_TOOL, run_offline_tool
 from lensdff.shared.client import Client
 from lensdff.shared.config import runtime_settings
 from lensdff.shared.errors import BadRequestError
@@ -203,20 +204,13 @@ def add_demo_arguments(
 
 def demo_main(args: argparse.Namespace) -> int:
     if args.demo_command in ("export", "import"):
-        from lensdff.distill.service import DistillSettings
-        from lensdff.distill.store import DemoStore
-
-        data_dir = args.data_dir or DistillSettings.from_env().data_dir
-        # Export reads a store that must exist; import may start a new one.
-        with DemoStore(data_dir, create=args.demo_command == "import") as store:
-            if args.demo_command == "export":
-                ids = [i.strip() for i in args.ids.split(",")] if args.ids else None
-                written = store.export(args.path, ids)
-                print(f"exported {len(written)} demos to {args.path}")
-            else:
-                read = store.import_(args.path)
-                print(f"imported {len(read)} demos: {', '.join(read)}")
-        return 0
+        # On the store folder, no service needed: distill's own offline tool does it.
+        argv = [args.demo_command, str(args.path)]
+        if args.data_dir is not None:
+            argv += ["--data-dir", str(args.data_dir)]
+        if args.demo_command == "export" and args.ids:
+            argv += ["--ids", args.ids]
+        return run_offline_tool(DEMO_STORE_TOOL, argv, relay_output=True)
     with Client.connect(runtime_settings(args, connect_timeout_s=5.0)) as client:
         if args.demo_command == "add":
             added = demo_add(client, args.folder, args.timeout_s)

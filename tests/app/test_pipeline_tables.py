@@ -15,8 +15,6 @@ from lensdff.app.main_job import summary_line
 from lensdff.app.plan import DEMO_OBJECTS, TEST_OBJECTS, TEST_SCENES
 from lensdff.app.report import write_report
 from lensdff.app.tune import ValidationOutcome, best_tau, success_curve
-from lensdff.distill.store import read_tau_file, write_tau_file
-from lensdff.shared.errors import BadRequestError
 
 
 def _outcome(method: str, layout: int, held: list[float], error: str | None = None):
@@ -132,17 +130,6 @@ def test_tau_curve_takes_each_targets_branch_from_its_similarity() -> None:
     # Ties (0.0 .. 0.3 and 0.75 .. 1.0 both give 35 %) go to the value nearest the current.
     assert best_tau(list(curve.items()), current=0.6) == 0.75
     assert best_tau(list(curve.items()), current=0.1) == 0.1
-
-
-def test_tau_file_round_trip_and_refusal(tmp_path: Path) -> None:
-    path = tmp_path / "tau.json"
-    assert read_tau_file(path) == {}
-    write_tau_file(path, "embedded-minilm-v1", 0.55)
-    write_tau_file(path, "clip:vit", 0.63)
-    assert read_tau_file(path) == {"embedded-minilm-v1": 0.55, "clip:vit": 0.63}
-    path.write_text('{"embedded-minilm-v1": 3}')
-    with pytest.raises(BadRequestError, match="outside"):
-        read_tau_file(path)
 
 
 def test_benchmark_objects_are_disjoint_and_in_the_library() -> None:
