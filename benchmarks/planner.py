@@ -126,25 +126,26 @@ def time_neighbour_search(
     field: FeatureField, demo: DemoGrasp, config: PlannerConfig
 ) -> tuple[float, float]:
     """(seconds in the neighbour search, seconds of the whole `optimize`) of one call: the
-    search and what is cached with it (`_Problem.refresh`, every `refresh_every`
+    search and what is cached with it (`optimize.search_neighbours`, every `refresh_every`
     iterations), timed by wrapping it."""
     from lensdff.planner import optimize as module
 
     spent = [0.0]
-    original = module._Problem.refresh
+    original = module.search_neighbours
 
-    def timed(self, points_planes):  # type: ignore[no-untyped-def]
+    def timed(objective, points_planes):  # type: ignore[no-untyped-def]
         start = time.perf_counter()
-        original(self, points_planes)
+        result = original(objective, points_planes)
         spent[0] += time.perf_counter() - start
+        return result
 
-    module._Problem.refresh = timed  # type: ignore[method-assign]
+    module.search_neighbours = timed
     try:
         start = time.perf_counter()
         optimize(field, demo, field, "cylindrical", config, table_z=0.0)
         total = time.perf_counter() - start
     finally:
-        module._Problem.refresh = original  # type: ignore[method-assign]
+        module.search_neighbours = original
     return spent[0], total
 
 
