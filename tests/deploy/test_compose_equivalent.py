@@ -32,7 +32,7 @@ import pytest
 import zenoh
 from grasp_check import record_then_grasp
 from lensdff.app.stack import free_port, tail
-from lensdff.distill.service import DistillSettings
+from lensdff.distill.config import DistillSettings
 from lensdff.shared import messages as m
 from lensdff.shared.client import Client
 from lensdff.shared.codec import ENCODING_FRAME, ENCODING_JSON, decode

@@ -26,10 +26,10 @@ from typing import Any
 import pytest
 import yaml
 import zenoh
-from lensdff.distill.service import DistillSettings
-from lensdff.evaluator.config import EvaluatorConfig
+from lensdff.distill.config import DistillSettings
+from lensdff.evaluator.config import EvaluatorSettings
 from lensdff.perception.config import PerceptionConfig
-from lensdff.planner.service import planner_config_from_env
+from lensdff.planner.config import PlannerSettings
 from lensdff.shared.config import ENV, RuntimeEnv, lensdff_home
 from lensdff.shared.keys import SERVICES
 from lensdff.shared.settings import Settings
@@ -235,11 +235,11 @@ def service_environment(
 # `lensdff` command line, which every container runs as its health check), and each
 # service's own.
 RUNTIME_SETTINGS: tuple[Callable[..., Any], ...] = (RuntimeEnv, lensdff_home)
-SERVICE_SETTINGS: dict[str, Callable[..., Any]] = {
-    "perception": PerceptionConfig.from_env,  # services/perception/config.py
-    "distill": DistillSettings.from_env,  # services/distill/service.py
-    "planner": planner_config_from_env,  # LENSDFF_PLANNER_<FIELD> of PlannerConfig
-    "evaluator": EvaluatorConfig.from_env,  # LENSDFF_EVAL_<FIELD>, LENSDFF_EVAL_WORKERS
+SERVICE_SETTINGS: dict[str, type[Settings]] = {  # each in services/<name>/config.py
+    "perception": PerceptionConfig,
+    "distill": DistillSettings,
+    "planner": PlannerSettings,  # LENSDFF_PLANNER_<FIELD>
+    "evaluator": EvaluatorSettings,  # LENSDFF_EVAL_<FIELD>, LENSDFF_EVAL_WORKERS
 }
 # The object library's variables (shared/sim/config.py: user catalogues, their V-HACD cache),
 # read from the process environment by every service that loads the library.
@@ -455,17 +455,19 @@ def test_each_service_reads_the_runtimes_variables_and_its_own() -> None:
     } == own["perception"]
     assert {"LENSDFF_DATA_DIR", "LENSDFF_DISTILL_BACKEND", "LENSDFF_DISTILL_RETRIEVAL"} == own[
         "distill"
-    ]
+    ]  # and LENSDFF_HOME, the runtime's, for the default data folder
     assert {"LENSDFF_PLANNER_ITERATIONS", "LENSDFF_PLANNER_USE_COLLISION"} <= own["planner"]
     assert all(name.startswith("LENSDFF_PLANNER_") for name in own["planner"])
     assert "LENSDFF_PLANNER_FEATURES" not in own["planner"]  # a nested config: ignored
     assert {"LENSDFF_EVAL_WORKERS", "LENSDFF_EVAL_HOLD_DURATION_S"} <= own["evaluator"]
     assert all(name.startswith("LENSDFF_EVAL_") for name in own["evaluator"])
     assert "LENSDFF_EVAL_BUCKETS_S" not in own["evaluator"]  # looked up, then ignored
-    # Each of these is what the service's code builds its settings with.
+    # Each of these is the one settings class of the service's config.py, which its
+    # service.py builds its settings from.
     for name, settings in SERVICE_SETTINGS.items():
+        assert settings.__module__ == f"lensdff.{name}.config", name
         source = inspect.getsource(importlib.import_module(f"lensdff.{name}.service"))
-        assert f"{settings.__qualname__}(" in source, name
+        assert f"from lensdff.{name}.config import" in source, name
     runtime_source = inspect.getsource(importlib.import_module("lensdff.shared.runtime"))
     assert "runtime_settings(" in runtime_source
 
