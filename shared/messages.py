@@ -129,7 +129,7 @@ class FeatureField(Part):
     """A distilled feature field on an object cloud, ready for grasp optimisation.
 
     Aligned modes (`enhance`, `lensdff`) are rank one: the feature of point i is
-    `scalars[i] * direction` (design.md, "A consequence worth exploiting"), so only the
+    `scalars[i] * direction` (docs/method.md, "Rank-one fields"), so only the
     scalars (N,) and the direction (D,) travel. Mode `none` sends the raw features (N, D).
     """
 

@@ -13,7 +13,7 @@ neighbours plus the background's share sum to 1. Without it (None, the paper's f
 hand point far from the object still reads its nearest points' features at full strength,
 and a cloud of near-constant features gives no pull toward the object at all.
 
-Aligned features have rank one (design.md, "A consequence worth exploiting"): feature i is
+Aligned features have rank one (docs/method.md, "Rank-one fields"): feature i is
 scalars[i] * direction, so f(q) = b(q) * direction with b(q) = sum_i w_i scalars[i]. The
 optimiser's hot loop works on those scalars (`FieldReader.scalars`); the D-dimensional path
 (`FieldReader.features`) is for fields given as raw (N, D) features (the "no alignment"
