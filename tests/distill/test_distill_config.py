@@ -4,9 +4,6 @@ retrieval rule refused at start, naming the variable and the rules it takes."""
 from __future__ import annotations
 
 import argparse
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -15,6 +12,7 @@ from lensdff.distill.service import DistillService
 from lensdff.shared.config import RuntimeSettings
 from lensdff.shared.messages import RETRIEVAL_RULES
 from lensdff.shared.settings import SettingsError
+from processes import run_service
 
 
 def test_the_retrieval_rule_comes_from_the_environment(tmp_path: Path) -> None:
@@ -58,15 +56,8 @@ def test_flags_win_over_the_environment(tmp_path: Path) -> None:
 def test_the_service_refuses_a_bogus_rule_at_start_before_connecting(tmp_path: Path) -> None:
     """The settings are read before the store is opened or Zenoh is reached: the process
     exits at once (services retry a connection forever, so reaching it would hang)."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("LENSDFF_")}
-    env.update(LENSDFF_HOME=str(tmp_path), LENSDFF_DISTILL_RETRIEVAL="bogus")
-    started = subprocess.run(
-        [sys.executable, "-m", "lensdff.distill.service"],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    settings = {"LENSDFF_HOME": str(tmp_path), "LENSDFF_DISTILL_RETRIEVAL": "bogus"}
+    started = run_service("distill", settings)
     assert started.returncode == 2, started.stderr
     assert "LENSDFF_DISTILL_RETRIEVAL='bogus'" in started.stderr
     assert not (tmp_path / "data").exists()  # the store was never opened

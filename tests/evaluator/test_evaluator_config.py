@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import subprocess
-import sys
 import time
 
 import pytest
 from lensdff.evaluator.config import FIXED_PROTOCOL_FIELDS, EvaluatorSettings, TrialProtocol
 from lensdff.shared.settings import SettingsError, load_settings
+from processes import run_service
 
 
 def test_protocol_constants_come_from_one_config() -> None:
@@ -53,15 +52,8 @@ def test_bad_values_are_settings_errors_naming_the_variable(variable: str, value
 def test_the_service_stops_at_start_on_a_bad_value(variable: str, value: str) -> None:
     """Settings are read before the Zenoh session opens: with no router to reach (the
     service would retry forever), it still exits at once, naming the variable."""
-    env = {**os.environ, variable: value, "LENSDFF_ZENOH_CONNECT": "tcp/127.0.0.1:9"}
     started = time.monotonic()
-    done = subprocess.run(
-        [sys.executable, "-m", "lensdff.evaluator.service"],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    done = run_service("evaluator", {variable: value}, timeout_s=60)
     assert done.returncode != 0
     assert variable in done.stderr
     assert time.monotonic() - started < 30

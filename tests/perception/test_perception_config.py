@@ -3,9 +3,6 @@ variable, and a service that stops at start on a bad value."""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -16,6 +13,7 @@ from lensdff.perception.config import (
     add_perception_arguments,
 )
 from lensdff.shared.settings import SettingsError
+from processes import run_service
 
 
 def test_the_category_check_setting() -> None:
@@ -85,19 +83,9 @@ def test_bad_values_name_the_variable_and_what_it_takes(env: dict[str, str], mes
 def test_the_service_stops_at_start_on_a_typo() -> None:
     """Settings are read before any model loads or Zenoh opens: a typo'd boolean stops the
     process at once, with the variable named on stderr."""
-    env = {
-        **os.environ,
-        "LENSDFF_CATEGORY_CHECK": "flase",
-        "LENSDFF_ZENOH_CONNECT": "tcp/127.0.0.1:9",  # nothing listens: never reached
-        "LENSDFF_CONNECT_TIMEOUT_S": "1",
-    }
     started = time.monotonic()
-    done = subprocess.run(
-        [sys.executable, "-m", "lensdff.perception.service"],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
+    done = run_service(
+        "perception", {"LENSDFF_CATEGORY_CHECK": "flase", "LENSDFF_CONNECT_TIMEOUT_S": "1"}
     )
     elapsed_s = time.monotonic() - started
     assert done.returncode != 0

@@ -3,17 +3,13 @@ and a bad value stopping the service at start with a message naming the variable
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 from lensdff.planner.config import PlannerConfig, PlannerSettings, planner_config
 from lensdff.shared.settings import BOOLEAN_VALUES, SettingsError
+from processes import run_service
 
 # An endpoint nothing listens on: a service that tried to connect would hang, not exit.
-NOWHERE = "tcp/127.0.0.1:9"
 
 
 def test_planner_settings_come_from_the_environment_with_errors_naming_the_variable() -> None:
@@ -92,14 +88,7 @@ def test_values_out_of_range_are_refused(variable: str, value: str) -> None:
     ],
 )
 def test_the_service_stops_at_start_on_a_bad_setting(variable: str, value: str, takes: str) -> None:
-    env = {**os.environ, "LENSDFF_ZENOH_CONNECT": NOWHERE, variable: value}
     # A service that got as far as its session would retry forever: the timeout fails it.
-    done = subprocess.run(
-        [sys.executable, "-m", "lensdff.planner.service"],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    done = run_service("planner", {variable: value}, timeout_s=60)
     assert done.returncode != 0
     assert f"{variable}='{value}'" in done.stderr and takes in done.stderr, done.stderr
