@@ -229,21 +229,24 @@ def make_scene(
 ) -> Scene:
     """A settled table scene, identical for the same arguments and library.
 
-    `object_names` are categories or aliases ("cup", "soup"), placed in that order; when
-    None, `n_objects` distinct categories are drawn from the library by the seed. A name
+    `object_names` are categories or aliases ("cup", "soup"), placed in that order, of any
+    split; when None, `n_objects` distinct "train" categories are drawn by the seed. A name
     used twice gets a number ("mug", "mug 2"). Each object's size and colour come from an
     instance seed drawn from `seed`.
     """
     library = library or default_library()
     rng = _scene_rng(seed)
     if object_names is None:
-        if not 1 <= n_objects <= min(PLACEMENT.max_objects, len(library)):
+        # Only the "train" split, in library order (docs/perception.md): random scenes never
+        # show an object the vision model was not trained on.
+        train_names = library.names(split="train")
+        if not 1 <= n_objects <= min(PLACEMENT.max_objects, len(train_names)):
             raise SceneError(
-                f"n_objects must be 1..{min(PLACEMENT.max_objects, len(library))}, got {n_objects}"
+                f"n_objects must be 1..{min(PLACEMENT.max_objects, len(train_names))}, "
+                f"got {n_objects}"
             )
-        all_names = library.names()
-        picks = rng.permutation(len(all_names))[:n_objects]  # choice() correlates across seeds
-        categories = [all_names[int(i)] for i in picks]
+        picks = rng.permutation(len(train_names))[:n_objects]  # choice() correlates across seeds
+        categories = [train_names[int(i)] for i in picks]
     else:
         if not 1 <= len(object_names) <= PLACEMENT.max_objects:
             raise SceneError(

@@ -478,6 +478,331 @@ def build_headphones(d: Mapping[str, float]) -> list[PartSpec]:
     return [PartSpec("headband", band), PartSpec("ear cups", cups, relative_density=1.5)]
 
 
+# ---- held-out categories (docs/perception.md: never trained on, for reporting only) ------
+def build_tumbler(d: Mapping[str, float]) -> list[PartSpec]:
+    r, h, wall = d["radius"], d["height"], d["wall"]
+    base_r = d["base_ratio"] * r
+    body = shapes.revolved_shell(np.array([[base_r, 0.0], [r, h]]), wall, staves=16)
+    bottom = shapes.cylinder(base_r - wall + 0.001, 0.006, center_m=(0, 0, 0.003))
+    return [PartSpec("body", body + [bottom])]
+
+
+def build_spray_bottle(d: Mapping[str, float]) -> list[PartSpec]:
+    r, h, squash = d["radius"], d["height"], d["depth_ratio"]
+    s = h / 0.26  # the sprayer is drawn for a 260 mm bottle and scaled with it
+    body_h = 0.66 * h
+    profile = np.array(
+        [
+            [0.95 * r, 0.0],
+            [r, 0.06 * body_h],
+            [r, 0.72 * body_h],
+            [0.82 * r, 0.88 * body_h],
+            [0.45 * r, 0.97 * body_h],
+            [0.42 * r, body_h],
+        ]
+    )
+    body = shapes.revolved_solid(profile, sections=24, scale_xy=(1.0, squash))
+    collar = shapes.cylinder(0.44 * r, 0.022 * s, center_m=(0, 0, body_h + 0.009 * s))
+    z0 = body_h + 0.018 * s  # underside of the sprayer head
+    head = shapes.hull(
+        np.array(
+            [
+                [x, side * y, z]
+                for side in (-1, 1)
+                for x, y, z in (
+                    (-0.022 * s, 0.016 * s, z0),
+                    (-0.026 * s, 0.015 * s, z0 + 0.055 * s),
+                    (0.064 * s, 0.012 * s, z0 + 0.05 * s),
+                    (0.064 * s, 0.012 * s, z0 + 0.028 * s),
+                    (0.02 * s, 0.015 * s, z0),
+                )
+            ]
+        )
+    )
+    trigger = shapes.hull(
+        np.array(
+            [
+                [x, side * 0.007 * s, z]
+                for side in (-1, 1)
+                for x, z in (
+                    (0.03 * s, z0 + 0.012 * s),
+                    (0.046 * s, z0 + 0.012 * s),
+                    (0.036 * s, z0 - 0.045 * s),
+                    (0.046 * s, z0 - 0.042 * s),
+                )
+            ]
+        )
+    )
+    nozzle = shapes.cylinder(
+        0.0065 * s, 0.012 * s, center_m=(0.068 * s, 0, z0 + 0.039 * s), axis=(1, 0, 0)
+    )
+    return [
+        PartSpec("body", body),
+        PartSpec("sprayer", [collar, head], colour="white", relative_density=0.4),
+        PartSpec("trigger", [trigger], colour="white", relative_density=0.6),
+        PartSpec("nozzle", [nozzle], colour="black"),
+    ]
+
+
+def build_tape_roll(d: Mapping[str, float]) -> list[PartSpec]:
+    r, w, t = d["radius"], d["width"], d["thickness"]
+    tape = shapes.revolved_shell(np.array([[r, 0.0], [r, w]]), t, staves=20)
+    core_r = r - t + 0.0005
+    core = shapes.revolved_shell(np.array([[core_r, 0.0], [core_r, w]]), 0.003, staves=20)
+    return [PartSpec("tape", tape), PartSpec("core", core, colour="tan", relative_density=0.5)]
+
+
+def build_toy_car(d: Mapping[str, float]) -> list[PartSpec]:
+    length, width, height = d["length"], d["width"], d["height"]
+    wheel_r, wheel_w = 0.24 * height, 0.2 * width
+    lower_low, lower_high = 0.55 * wheel_r, 0.6 * height
+    lower = shapes.rounded_box(
+        (length, width - 0.004, lower_high - lower_low),
+        0.2 * width,
+        center_m=(0, 0, 0.5 * (lower_low + lower_high)),
+    )
+
+    def cabin_points(z_low: float, z_high: float, half_y: float) -> np.ndarray:
+        return np.array(
+            [
+                [x, side * half_y * (0.92 if z == z_high else 1.0), z]
+                for side in (-1, 1)
+                for x, z in (
+                    (-0.32 * length, z_low),
+                    (0.22 * length, z_low),
+                    (-0.22 * length, z_high),
+                    (0.06 * length, z_high),
+                )
+            ]
+        )
+
+    cabin = shapes.hull(cabin_points(lower_high - 0.002, height, 0.42 * width))
+    z_glass = lower_high + 0.2 * (height - lower_high)
+    windows = shapes.hull(
+        cabin_points(z_glass, lower_high + 0.85 * (height - lower_high), 0.425 * width)
+        * np.array([0.9, 1.0, 1.0])
+    )
+    wheels = [
+        shapes.cylinder(
+            wheel_r,
+            wheel_w,
+            center_m=(sx * 0.32 * length, sy * (0.5 * width - 0.5 * wheel_w + 0.001), wheel_r),
+            axis=(0, 1, 0),
+            sections=16,
+        )
+        for sx in (-1, 1)
+        for sy in (-1, 1)
+    ]
+    return [
+        PartSpec("body", [lower, cabin]),
+        PartSpec("windows", [windows], colour="light blue", relative_density=0.5),
+        PartSpec("wheels", wheels, colour="black"),
+    ]
+
+
+def build_kettle(d: Mapping[str, float]) -> list[PartSpec]:
+    r, h = d["radius"], d["height"]
+    profile = _smooth_profile(
+        np.array(
+            [
+                [0.86 * r, 0.0],
+                [0.97 * r, 0.12 * h],
+                [r, 0.4 * h],
+                [0.9 * r, 0.72 * h],
+                [0.64 * r, 0.93 * h],
+                [0.52 * r, h],
+            ]
+        ),
+        9,
+    )
+    body = shapes.revolved_solid(profile, sections=24)
+    lid = shapes.cylinder(0.5 * r, 0.012, center_m=(0, 0, h + 0.005), sections=24)
+    knob = shapes.ellipsoid((0.013, 0.013, 0.011), (0, 0, h + 0.015))
+    angles = np.linspace(0.0, np.pi, 11)
+    handle_path = np.stack(
+        [
+            0.62 * r * np.cos(angles),
+            np.zeros_like(angles),
+            0.9 * h + d["handle_height"] * np.sin(angles),
+        ],
+        axis=1,
+    )
+    handle = shapes.swept_tube(
+        handle_path, 0.0085, sections=10, squash=0.8, normal_hint=(0.0, 1.0, 0.0)
+    )
+    spout_path = np.array(
+        [
+            [0.72 * r, 0.0, 0.28 * h],
+            [r + 0.012, 0.0, 0.38 * h],
+            [r + 0.034, 0.0, 0.52 * h],
+            [r + 0.05, 0.0, 0.66 * h],
+        ]
+    )
+    spout = shapes.swept_tube(
+        spout_path,
+        np.array([0.017, 0.013, 0.0105, 0.0085]),
+        sections=10,
+        normal_hint=(0.0, 1.0, 0.0),
+    )
+    return [
+        PartSpec("body", body),
+        PartSpec("lid", [lid, knob]),
+        PartSpec("handle", handle, colour="black"),
+        PartSpec("spout", spout),
+    ]
+
+
+def build_flashlight(d: Mapping[str, float]) -> list[PartSpec]:
+    length, r = d["length"], d["barrel_radius"]
+    big_r = d["head_ratio"] * r
+    sections, phase = 8, np.pi / 8  # octagons resting on a face, as a torch does not roll
+    head_l, flare_l = 0.2 * length, 0.08 * length
+    x_flare = length - head_l - flare_l
+
+    def tube(x0: float, x1: float, r0: float, r1: float) -> list[trimesh.Trimesh]:
+        path = np.array([[x0, 0.0, 0.0], [x1, 0.0, 0.0]])
+        return shapes.swept_tube(
+            path, np.array([r0, r1]), sections=sections, normal_hint=(0, 0, 1), phase_rad=phase
+        )
+
+    barrel = tube(0.0, x_flare + 0.001, r, r)
+    x_head = x_flare + flare_l - 0.001
+    head = tube(x_flare, x_flare + flare_l, r, big_r) + tube(x_head, length, big_r, big_r)
+    lens = shapes.cylinder(
+        0.8 * big_r, 0.002, center_m=(length + 0.0005, 0, 0), axis=(1, 0, 0), sections=16
+    )
+    button = shapes.box((0.014, 0.009, 0.006), (x_flare - 0.025, 0, r * np.cos(phase) + 0.002))
+    # Lie on the barrel's tail end and the head's back edge: tilt the head end up.
+    tilt = np.arctan2((big_r - r) * np.cos(phase), x_head)
+    lying = shapes.pose((0, 0, 0), (0.0, -tilt, 0.0))
+    return [
+        PartSpec("body", _rotated(barrel, lying)),
+        PartSpec("head", _rotated(head, lying)),
+        PartSpec("lens", _rotated([lens], lying), colour="white"),
+        PartSpec("button", _rotated([button], lying), colour="grey"),
+    ]
+
+
+def build_sponge(d: Mapping[str, float]) -> list[PartSpec]:
+    length, width, height, pad = d["length"], d["width"], d["height"], d["pad"]
+    body = shapes.rounded_box(
+        (length, width, height - pad), 0.006, center_m=(0, 0, 0.5 * (height - pad))
+    )
+    scourer = shapes.rounded_box(
+        (length - 0.001, width - 0.001, pad + 0.001),
+        0.0055,
+        center_m=(0, 0, height - 0.5 * pad - 0.0005),
+    )
+    return [
+        PartSpec("body", [body]),
+        PartSpec("scourer", [scourer], colour="dark green", relative_density=3.0),
+    ]
+
+
+def build_remote_control(d: Mapping[str, float]) -> list[PartSpec]:
+    length, width, height = d["length"], d["width"], d["height"]
+    body = shapes.rounded_box((length, width, height), 0.3 * width, center_m=(0, 0, height / 2))
+    key_r, key_h = 0.0036, 0.003
+    buttons = [
+        shapes.cylinder(
+            key_r,
+            key_h,
+            center_m=(x, y, height + 0.5 * key_h - 0.001),
+            sections=10,
+        )
+        for x in np.linspace(-0.3 * length, 0.12 * length, 4)
+        for y in (-0.25 * width, 0.0, 0.25 * width)
+    ]
+    power = shapes.cylinder(
+        0.0048, key_h, center_m=(0.36 * length, 0.2 * width, height + 0.5 * key_h - 0.001)
+    )
+    return [
+        PartSpec("body", [body]),
+        PartSpec("buttons", buttons, colour="grey"),
+        PartSpec("power button", [power], colour="red"),
+    ]
+
+
+# ---- validation categories (docs/perception.md: for tuning open-set rules only) ----------
+def build_jar(d: Mapping[str, float]) -> list[PartSpec]:
+    r, h = d["radius"], d["height"]
+    body_h = 0.86 * h
+    profile = np.array(
+        [
+            [0.93 * r, 0.0],
+            [r, 0.06 * body_h],
+            [r, 0.8 * body_h],
+            [0.9 * r, 0.93 * body_h],
+            [0.86 * r, body_h],
+        ]
+    )
+    body = shapes.revolved_solid(profile, sections=24)
+    lid_h = h - body_h + 0.002
+    lid = shapes.cylinder(0.92 * r, lid_h, center_m=(0, 0, body_h - 0.002 + lid_h / 2), sections=24)
+    return [PartSpec("body", body), PartSpec("lid", [lid], colour="silver", relative_density=0.5)]
+
+
+def build_rubber_duck(d: Mapping[str, float]) -> list[PartSpec]:
+    s = d["scale"]
+
+    def blob(radii, center, floor=None):
+        return shapes.ellipsoid(
+            tuple(s * np.asarray(radii)), tuple(s * np.asarray(center)), 2, floor
+        )
+
+    body = blob((0.044, 0.034, 0.028), (0.0, 0.0, 0.028), floor=0.008 * s)
+    tail = blob((0.014, 0.016, 0.014), (-0.036, 0.0, 0.046))
+    head = blob((0.022, 0.021, 0.022), (0.022, 0.0, 0.07))
+    beak = blob((0.014, 0.011, 0.0055), (0.045, 0.0, 0.066))
+    eyes = [blob((0.0032, 0.0032, 0.0032), (0.036, side * 0.011, 0.079)) for side in (-1, 1)]
+    return [
+        PartSpec("body", [body, tail]),
+        PartSpec("head", [head]),
+        PartSpec("beak", [beak], colour="orange"),
+        PartSpec("eyes", eyes, colour="black"),
+    ]
+
+
+def build_stapler(d: Mapping[str, float]) -> list[PartSpec]:
+    length, width, height = d["length"], d["width"], d["height"]
+    plate_h = 0.008
+    plate = shapes.rounded_box((length, width, plate_h), 0.4 * width, center_m=(0, 0, plate_h / 2))
+    hinge = shapes.box(
+        (0.026, 0.8 * width, 0.5 * height), (-0.5 * length + 0.015, 0, 0.25 * height + 0.002)
+    )
+    x_back, x_front = -0.5 * length + 0.004, 0.5 * length - 0.004
+    top = shapes.hull(
+        np.array(
+            [
+                [x, side * y, z]
+                for side in (-1, 1)
+                for x, y, z in (
+                    (x_back, 0.46 * width, 0.42 * height),
+                    (x_back, 0.46 * width, height),
+                    (x_front, 0.42 * width, 0.78 * height),
+                    (x_front, 0.42 * width, 0.52 * height),
+                )
+            ]
+        )
+    )
+    magazine = shapes.box(
+        (0.84 * length, 0.5 * width, 0.16 * height),
+        (0.04 * length, 0, 0.38 * height),
+    )
+    return [
+        PartSpec("base", [plate, hinge], colour="black", relative_density=2.0),
+        PartSpec("top", [top]),
+        PartSpec("magazine", [magazine], colour="silver", relative_density=3.0),
+    ]
+
+
+def build_candle(d: Mapping[str, float]) -> list[PartSpec]:
+    r, h = d["radius"], d["height"]
+    body = shapes.cylinder(r, h, center_m=(0, 0, h / 2))
+    wick = shapes.cylinder(0.0012, 0.011, center_m=(0, 0, h + 0.0045), sections=8)
+    return [PartSpec("body", [body]), PartSpec("wick", [wick], colour="black")]
+
+
 BUILTIN_CATEGORIES: tuple[ObjectCategory, ...] = (
     ObjectCategory(
         name="mug",
@@ -742,5 +1067,165 @@ BUILTIN_CATEGORIES: tuple[ObjectCategory, ...] = (
         dimensions_m={"band_radius": (0.07, 0.085), "cup_radius": (0.033, 0.04)},
         caption_template="a pair of {colour} headphones",
         part_caption_template="the {part} of a pair of headphones",
+    ),
+    # ---- held out: never trained on, for reporting only (docs/perception.md) ----
+    ObjectCategory(
+        name="tumbler",
+        aliases=("drinking glass", "glass", "tumbler glass", "water glass", "highball glass"),
+        description="tapered drinking glass without a handle, hollow",
+        colours=("light blue", "white", "green", "grey", "pink", "orange"),
+        nominal_mass_kg=0.25,
+        friction=0.5,
+        build=build_tumbler,
+        dimensions_m={
+            "radius": (0.036, 0.042),
+            "height": (0.095, 0.12),
+            "wall": (0.003, 0.004),
+            "base_ratio": (0.78, 0.86),
+        },
+        split="held_out",
+    ),
+    ObjectCategory(
+        name="spray bottle",
+        aliases=("sprayer", "spray", "trigger spray", "cleaning spray", "mister"),
+        description="trigger spray bottle: oval body, white sprayer head with trigger and nozzle",
+        colours=("light blue", "blue", "green", "pink", "yellow", "orange", "purple"),
+        nominal_mass_kg=0.60,
+        friction=0.5,
+        build=build_spray_bottle,
+        dimensions_m={
+            "radius": (0.04, 0.046),
+            "height": (0.24, 0.28),
+            "depth_ratio": (0.68, 0.8),
+        },
+        split="held_out",
+    ),
+    ObjectCategory(
+        name="tape roll",
+        aliases=("tape", "roll of tape", "duct tape", "masking tape", "sticky tape"),
+        description="roll of tape lying flat on the table, cardboard core inside",
+        colours=("silver", "grey", "black", "red", "blue", "yellow", "beige"),
+        nominal_mass_kg=0.25,
+        friction=0.7,
+        build=build_tape_roll,
+        dimensions_m={
+            "radius": (0.045, 0.055),
+            "width": (0.038, 0.05),
+            "thickness": (0.01, 0.016),
+        },
+        split="held_out",
+    ),
+    ObjectCategory(
+        name="toy car",
+        aliases=("car", "model car", "race car", "little car", "toy vehicle"),
+        description="toy car on four black wheels, cabin with windows",
+        colours=("red", "blue", "yellow", "green", "orange", "silver", "white"),
+        nominal_mass_kg=0.12,
+        friction=0.6,
+        build=build_toy_car,
+        dimensions_m={"length": (0.1, 0.14), "width": (0.045, 0.06), "height": (0.04, 0.055)},
+        split="held_out",
+    ),
+    ObjectCategory(
+        name="kettle",
+        aliases=("tea kettle", "teakettle", "stovetop kettle", "water kettle"),
+        description="stovetop kettle: round body, lid with knob, handle arched over the top, spout",
+        colours=("silver", "red", "white", "blue", "green", "yellow", "orange"),
+        nominal_mass_kg=0.90,
+        friction=0.5,
+        build=build_kettle,
+        dimensions_m={
+            "radius": (0.075, 0.088),
+            "height": (0.12, 0.15),
+            "handle_height": (0.06, 0.072),
+        },
+        split="held_out",
+    ),
+    ObjectCategory(
+        name="flashlight",
+        aliases=("torch", "flash light", "electric torch", "pocket torch"),
+        description="flashlight lying on the table: faceted barrel, wider head, lens, button",
+        colours=("black", "red", "blue", "yellow", "orange", "green", "silver"),
+        nominal_mass_kg=0.18,
+        friction=0.6,
+        build=build_flashlight,
+        dimensions_m={
+            "length": (0.14, 0.19),
+            "barrel_radius": (0.012, 0.015),
+            "head_ratio": (1.3, 1.6),
+        },
+        split="held_out",
+    ),
+    ObjectCategory(
+        name="sponge",
+        aliases=("kitchen sponge", "dish sponge", "scrub sponge", "scouring sponge"),
+        description="kitchen sponge lying flat, dark green scouring pad on top",
+        colours=("yellow", "orange", "pink", "light blue", "blue", "beige"),
+        nominal_mass_kg=0.02,
+        friction=1.0,
+        build=build_sponge,
+        dimensions_m={
+            "length": (0.09, 0.11),
+            "width": (0.06, 0.072),
+            "height": (0.03, 0.045),
+            "pad": (0.005, 0.008),
+        },
+        split="held_out",
+    ),
+    ObjectCategory(
+        name="remote control",
+        aliases=("remote", "tv remote", "remote controller", "television remote", "clicker"),
+        description="TV remote lying flat: grey buttons on top, a red power button",
+        colours=("black", "white", "silver", "navy", "dark green"),
+        nominal_mass_kg=0.11,
+        friction=0.7,
+        build=build_remote_control,
+        dimensions_m={"length": (0.16, 0.2), "width": (0.042, 0.052), "height": (0.016, 0.022)},
+        split="held_out",
+    ),
+    # ---- validation: for tuning open-set rules, never a test result (docs/perception.md) ----
+    ObjectCategory(
+        name="jar",
+        aliases=("jam jar", "glass jar", "mason jar", "honey jar", "jar of jam"),
+        description="glass jar with shoulders and a metal screw lid",
+        colours=("red", "dark red", "orange", "purple", "yellow", "brown"),
+        nominal_mass_kg=0.45,
+        friction=0.5,
+        build=build_jar,
+        dimensions_m={"radius": (0.032, 0.04), "height": (0.08, 0.11)},
+        split="validation",
+    ),
+    ObjectCategory(
+        name="rubber duck",
+        aliases=("duck", "rubber ducky", "bath duck", "toy duck", "ducky"),
+        description="bath duck: round body and tail, head, orange beak, black eyes",
+        colours=("yellow", "pink", "light blue", "white", "light green", "red"),
+        nominal_mass_kg=0.035,
+        friction=0.8,
+        build=build_rubber_duck,
+        dimensions_m={"scale": (0.85, 1.2)},
+        split="validation",
+    ),
+    ObjectCategory(
+        name="stapler",
+        aliases=("desk stapler", "paper stapler", "office stapler"),
+        description="desk stapler lying along x: black base, hinged top, steel magazine",
+        colours=("red", "blue", "grey", "green", "white", "orange"),
+        nominal_mass_kg=0.25,
+        friction=0.6,
+        build=build_stapler,
+        dimensions_m={"length": (0.13, 0.16), "width": (0.032, 0.04), "height": (0.045, 0.06)},
+        split="validation",
+    ),
+    ObjectCategory(
+        name="candle",
+        aliases=("pillar candle", "wax candle", "scented candle"),
+        description="pillar candle with a black wick",
+        colours=("white", "beige", "red", "yellow", "purple", "light blue", "pink"),
+        nominal_mass_kg=0.33,
+        friction=0.5,
+        build=build_candle,
+        dimensions_m={"radius": (0.03, 0.04), "height": (0.07, 0.12)},
+        split="validation",
     ),
 )

@@ -1,22 +1,23 @@
 """User objects: a folder of OBJ/STL/URDF meshes and a `catalogue.toml` that describes them.
 
     [[object]]
-    name = "toy car"                # what users call it; unique in the library
-    aliases = ["car", "model car"]  # optional
-    mesh = "car.obj"                # OBJ, STL or URDF, relative to the catalogue file
+    name = "toy boat"               # what users call it; unique in the library
+    aliases = ["boat", "model boat"]  # optional
+    mesh = "boat.obj"               # OBJ, STL or URDF, relative to the catalogue file
     mass_kg = 0.2
     friction = 0.6                  # lateral (Coulomb) coefficient
     scale = 0.001                   # optional: mesh units -> metres; number or [sx, sy, sz]
     rotation_deg = [90, 0, 0]       # optional: xyz Euler turn into z-up (here: a y-up mesh)
     colour = "red"                  # optional: a colour word or [r, g, b] in 0..255
-    caption = "a red toy car"       # optional: default "a <colour> <name>"
+    caption = "a red toy boat"      # optional: default "a <colour> <name>"
     collision = "auto"              # optional: auto | convex | pieces | vhacd
+    split = "user"                  # optional: user | train | validation | held_out
 
     [[object.parts]]                # optional, instead of `mesh`: named parts
     name = "handle"
-    mesh = "car_handle.stl"
+    mesh = "boat_handle.stl"
     colour = "black"                # optional: default the object's colour
-    caption = "the handle of a toy car"
+    caption = "the handle of a toy boat"
     relative_density = 1.0
     collision = "convex"
 
@@ -27,6 +28,9 @@ its `<material>` colour the part colour unless the catalogue gives one).
 `convex` takes the hull; `pieces` takes each connected component's hull (a mesh already
 decomposed, e.g. by V-HACD or CoACD); `vhacd` decomposes it with PyBullet's V-HACD (cached);
 `auto` picks `convex` for a convex mesh, `pieces` for a set of convex components, else `vhacd`.
+
+`split` (docs/perception.md): a user's objects are `user` unless the catalogue says otherwise;
+the shipped vision model never saw them, and random scenes draw only `train` categories.
 
 Every problem raises `ObjectLibraryError` naming the file, the object and what is wrong.
 """
@@ -60,7 +64,14 @@ from lensdff.shared.sim.config import (
 )
 from lensdff.shared.sim.objects import shapes
 from lensdff.shared.sim.objects.colours import PALETTE, nearest_colour_word
-from lensdff.shared.sim.objects.model import RGB, ObjectCategory, ObjectLibraryError, PartSpec
+from lensdff.shared.sim.objects.model import (
+    RGB,
+    SPLITS,
+    ObjectCategory,
+    ObjectLibraryError,
+    PartSpec,
+    Split,
+)
 from scipy.spatial.transform import Rotation
 
 log = logging.getLogger(__name__)
@@ -83,6 +94,7 @@ OBJECT_FIELDS = {
     "colour": (str, list),
     "caption": (str,),
     "collision": (str,),
+    "split": (str,),
 }
 PART_FIELDS = {
     "name": (str,),
@@ -245,6 +257,7 @@ def _read_object(entry: Any, index: int, catalogue: Path) -> ObjectCategory:
             f"{where}: give either `mesh` or `parts` (a list of [[object.parts]])", path=catalogue
         )
     colour_word, colour_rgb = _colour(entry.get("colour", "grey"), where, catalogue)
+    split = _split(entry, where, catalogue)
     T_object_mesh = _transform(entry, where, catalogue)
     collision = _collision_mode(entry, where, catalogue)
 
@@ -284,7 +297,17 @@ def _read_object(entry: Any, index: int, catalogue: Path) -> ObjectCategory:
         jitter_colours=False,
         exact_rgb=colour_rgb,
         source=str(catalogue),
+        split=split,
     )
+
+
+def _split(entry: dict[str, Any], where: str, catalogue: Path) -> Split:
+    value = entry.get("split", "user")
+    if value not in SPLITS:
+        raise ObjectLibraryError(
+            f"{where}: split must be one of {', '.join(SPLITS)}, got {value!r}", path=catalogue
+        )
+    return cast(Split, value)
 
 
 def _escaped(text: str) -> str:

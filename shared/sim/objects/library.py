@@ -16,11 +16,13 @@ import trimesh
 from lensdff.shared.sim.config import CATALOGUES_ENV, TABLE
 from lensdff.shared.sim.objects.colours import PALETTE, jittered, nearest_colour_word
 from lensdff.shared.sim.objects.model import (
+    SPLITS,
     ObjectCategory,
     ObjectLibraryError,
     ObjectModel,
     ObjectPart,
     PartSpec,
+    Split,
     article,
 )
 
@@ -103,9 +105,21 @@ class ObjectLibrary:
         log.info("loaded %d objects from %s", len(categories), path)
         return [category.name for category in categories]
 
-    def names(self) -> list[str]:
-        """Category names in the order they were added (built-ins first)."""
-        return list(self._categories)
+    def names(self, split: Split | Iterable[Split] | None = None) -> list[str]:
+        """Category names in the order they were added (built-ins first).
+
+        With `split` ("train", or several: `("validation", "held_out")`), only the categories
+        of that split, in the same order (docs/perception.md).
+        """
+        if split is None:
+            return list(self._categories)
+        wanted = {split} if isinstance(split, str) else set(split)
+        unknown = wanted - set(SPLITS)
+        if unknown:
+            raise ObjectLibraryError(
+                f"unknown split(s) {sorted(unknown)}; splits: {', '.join(SPLITS)}"
+            )
+        return [name for name, category in self._categories.items() if category.split in wanted]
 
     def __contains__(self, name: object) -> bool:
         return isinstance(name, str) and normalise_name(name) in self._lookup

@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import cast
+from typing import Literal, cast, get_args
 
 import numpy as np
 import trimesh
@@ -21,6 +21,12 @@ from lensdff.shared.errors import BadRequestError
 from scipy.spatial import ConvexHull
 
 RGB = tuple[int, int, int]
+
+# Which use a category may be put to (docs/perception.md): "train" categories are the ones
+# the shipped vision model was trained on, "validation" ones tune open-set rules, "held_out"
+# ones are for reporting only, "user" ones come from a user catalogue.
+Split = Literal["train", "validation", "held_out", "user"]
+SPLITS: tuple[Split, ...] = get_args(Split)
 
 
 class ObjectLibraryError(BadRequestError, ValueError):
@@ -146,6 +152,7 @@ class ObjectCategory:
     `dimensions_m` maps each dimension the generator reads to the (low, high) range a seed
     draws it from; `nominal_mass_kg` is the mass at the middle of every range, and an
     instance's mass scales with its volume. `build` turns the drawn dimensions into parts.
+    `split` says what the category may be used for (docs/perception.md).
     """
 
     name: str
@@ -161,6 +168,14 @@ class ObjectCategory:
     jitter_colours: bool = True  # user objects given an exact RGB keep it
     exact_rgb: RGB | None = None  # the instance colour's RGB, instead of the palette's
     source: str = "builtin"  # or the catalogue file that defined it
+    split: Split = "train"
+
+    def __post_init__(self) -> None:
+        if self.split not in SPLITS:
+            raise ObjectLibraryError(
+                f"object {self.name!r}: split must be one of {', '.join(SPLITS)}, "
+                f"got {self.split!r}"
+            )
 
     @property
     def varies_with_seed(self) -> bool:
