@@ -74,7 +74,7 @@ NEW = {
     "remote control": ("held_out", ("body", "buttons", "power button")),
     "jar": ("validation", ("body", "lid")),
     "rubber duck": ("validation", ("body", "head", "beak", "eyes")),
-    "stapler": ("validation", ("base", "top", "magazine")),
+    "stapler": ("validation", ("base plate", "arm", "magazine")),
     "candle": ("validation", ("body", "wick")),
 }
 

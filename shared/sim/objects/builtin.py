@@ -5,6 +5,10 @@ named parts made of convex pieces (see `shapes.py`), in the category's canonical
 pose; the library then moves the base to z = 0 and centres the bounding box on the z axis.
 Sizes follow the YCB object set where it has the object (soup can r 33 mm x 101 mm,
 mustard bottle 175 mm, ...); masses are the real objects' at the middle of each size range.
+
+The first 23 categories are the "train" split the shipped vision model was trained on; the
+held-out and validation ones follow them, so library order and random scenes (drawn from
+"train" only) are as they were (docs/perception.md).
 """
 
 from __future__ import annotations
@@ -790,8 +794,8 @@ def build_stapler(d: Mapping[str, float]) -> list[PartSpec]:
         (0.04 * length, 0, 0.38 * height),
     )
     return [
-        PartSpec("base", [plate, hinge], colour="black", relative_density=2.0),
-        PartSpec("top", [top]),
+        PartSpec("base plate", [plate, hinge], colour="black", relative_density=2.0),
+        PartSpec("arm", [top]),
         PartSpec("magazine", [magazine], colour="silver", relative_density=3.0),
     ]
 
@@ -1087,7 +1091,7 @@ BUILTIN_CATEGORIES: tuple[ObjectCategory, ...] = (
     ),
     ObjectCategory(
         name="spray bottle",
-        aliases=("sprayer", "spray", "trigger spray", "cleaning spray", "mister"),
+        aliases=("spray", "trigger spray", "cleaning spray", "mister", "plant mister"),
         description="trigger spray bottle: oval body, white sprayer head with trigger and nozzle",
         colours=("light blue", "blue", "green", "pink", "yellow", "orange", "purple"),
         nominal_mass_kg=0.60,
@@ -1209,7 +1213,7 @@ BUILTIN_CATEGORIES: tuple[ObjectCategory, ...] = (
     ObjectCategory(
         name="stapler",
         aliases=("desk stapler", "paper stapler", "office stapler"),
-        description="desk stapler lying along x: black base, hinged top, steel magazine",
+        description="desk stapler lying along x: black base plate, hinged arm, steel magazine",
         colours=("red", "blue", "grey", "green", "white", "orange"),
         nominal_mass_kg=0.25,
         friction=0.6,
