@@ -11,10 +11,11 @@ The trials are those of the one perception evaluation
 
 - named: "the {name}", "a {colour} {name}"; paraphrase: held-out paraphrases never used in
   training (`lensdff.perception.evaluation.HELD_OUT_PARAPHRASES`); absent: "the {name}" for
-  every library category not in the scene, where the right answer is `not_found`;
-- the library category check (`CategoryCheck`, on by default for this backend) is applied
-  as the service applies it; a prompt it refuses would have been accepted by the
-  threshold alone, so the figures without it are counted in the same pass;
+  every category of the model's trained vocabulary not in the scene, where the right
+  answer is `not_found`;
+- the category check (`CategoryCheck` over the trained vocabulary, on by default for this
+  backend) is applied as the service applies it; a prompt it refuses would have been
+  accepted by the threshold alone, so the figures without it are counted in the same pass;
 - part awareness: held-out mugs and hammers, handle pixels vs the other part's pixels
   (`lensdff.perception.evaluation.part_awareness`);
 - speed: median per view of segmentation + features (the `segment` call), per stage.
@@ -67,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         range(1, args.scenes + 1),
         PART_SEEDS,
         selection=SegmentSelection(threshold=threshold, category_check=check),
-        prompts=held_out_prompt_set(PROMPT_KINDS),
+        prompts=held_out_prompt_set(PROMPT_KINDS, absent_names=backend.vocabulary.names()),
     )
     hits = {kind: [t.hit for t in evaluation.of(kind)] for kind in PROMPT_KINDS}
     not_found = {kind: evaluation.not_found(kind) for kind in PROMPT_KINDS}

@@ -76,6 +76,8 @@ class VisionLanguageBackend(Protocol):
     name: str  # stable id stored with demos: demos from another backend are refused
     feature_dim: int  # D
     device: str  # "cpu" or "cuda[:i]"
+    # Optional, not checked here: `vocabulary`, the categories a trained backend knows
+    # (`lensdff.perception.vocabulary.trained_vocabulary`; None: open vocabulary).
 
     def encode_text(self, prompts: list[str]) -> np.ndarray:
         """Prompts -> (n, D) float32, unit norm."""

@@ -193,6 +193,10 @@ def maskclip_patch_features(model: CLIPModel, pixel_values: torch.Tensor) -> tor
 class ClipBackend:
     """A VisionLanguageBackend on a loaded CLIPModel; build it with `load_clip_backend`."""
 
+    # Open vocabulary: no trained category list, so no category check by default, and a
+    # check turned on takes every library category as known.
+    vocabulary = None
+
     def __init__(
         self,
         model: CLIPModel,

@@ -32,10 +32,12 @@ BACKENDS = ("embedded", "clip")
 DEFAULT_THRESHOLDS = {"embedded": 0.15, "clip": 0.15}
 
 # The category check (`lensdff.perception.select.CategoryCheck`): the winner must also look
-# like the category the prompt names among the object library's names. Off for CLIP by
-# default: CLIP is open-vocabulary, and a check against the library's names would refuse
-# objects the library does not know. The temperatures are those of the prompt's and the
-# winner's softmax over the captions, then the minimum agreement.
+# like the category the prompt names among the categories the vision model was trained on
+# (its vocabulary, `lensdff.perception.vocabulary`); a prompt naming another category is not
+# checked. Off for CLIP by default: CLIP is open-vocabulary, and a check against the
+# library's names would refuse objects the library does not know. The temperatures are
+# those of the prompt's and the winner's softmax over the captions, then the minimum
+# agreement.
 # Chosen by measurement: docs/experiments/2026-12-13-perception-threshold-and-category-check.md.
 CATEGORY_CHECK_DEFAULTS = {"embedded": True, "clip": False}
 CATEGORY_TEXT_TEMPERATURE = 0.1
@@ -62,8 +64,8 @@ class PerceptionConfig(Settings):
     category_check: bool | None = Field(
         None,
         description=(
-            f"{BOOLEAN_VALUES}: the chosen object must look like the prompt's library "
-            "category (default: on for embedded, off for clip)"
+            f"{BOOLEAN_VALUES}: the chosen object must look like the prompt's category, "
+            "when the vision model was trained on it (default: on for embedded, off for clip)"
         ),
     )
 

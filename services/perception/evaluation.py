@@ -9,7 +9,8 @@ One function, `evaluate_perception`, measures it for the benchmark
   (`test_views(scene, target)[0]`) rendered at 640x480, as the evaluator renders it;
 - prompts per target (`held_out_prompt_set`): named ("the {name}", "a {colour} {name}"),
   paraphrase (`HELD_OUT_PARAPHRASES`, never training captions) and absent ("the {name}"
-  for every library category not in the scene, where the right answer is not found);
+  for every "train" category of the library not in the scene, or every one of given
+  names, such as the backend's trained vocabulary; the right answer is not found);
 - selection, one of two:
   - `SegmentSelection`: the whole perception path (`segment`: the geometric segmenter,
     crop features, prompted selection with its threshold and category check); a hit is
@@ -89,9 +90,11 @@ def held_out_prompts(category: str, colour: str) -> list[str]:
 PromptSet = Callable[[int, Scene, str, str, str], dict[str, list[str]]]
 
 
-def held_out_prompt_set(kinds: Sequence[str] = PROMPT_KINDS) -> PromptSet:
+def held_out_prompt_set(
+    kinds: Sequence[str] = PROMPT_KINDS, absent_names: Sequence[str] | None = None
+) -> PromptSet:
     """The `kinds` of held-out prompts of a target (module docstring), in `PROMPT_KINDS`
-    order."""
+    order; absent prompts name `absent_names` (default: the library's "train" categories)."""
     unknown = set(kinds) - set(PROMPT_KINDS)
     if unknown:
         raise ValueError(f"unknown prompt kinds {sorted(unknown)}; known: {PROMPT_KINDS}")
@@ -100,10 +103,11 @@ def held_out_prompt_set(kinds: Sequence[str] = PROMPT_KINDS) -> PromptSet:
         seed: int, scene: Scene, target: str, category: str, colour: str
     ) -> dict[str, list[str]]:
         in_scene = {item.category for item in scene.objects}
+        names = default_library().names(split="train") if absent_names is None else absent_names
         every = {
             "named": [f"the {category}", f"{article(colour)} {colour} {category}"],
             "paraphrase": held_out_prompts(category, colour),
-            "absent": [f"the {name}" for name in default_library().names() if name not in in_scene],
+            "absent": [f"the {name}" for name in names if name not in in_scene],
         }
         return {kind: every[kind] for kind in PROMPT_KINDS if kind in kinds}
 

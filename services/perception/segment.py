@@ -9,7 +9,8 @@
 3. `_crop_features`: each candidate's crop is encoded by the vision-language backend
    (`lensdff.perception.features`).
 4. `_selected`: prompted selection (`lensdff.perception.select`): scores, the category
-   check, the winner, the threshold (`NotFoundError` below it).
+   check (for a prompt that names a trained category), the winner, the threshold
+   (`NotFoundError` below it).
 5. `_merged`: pieces of the winner's object that clustering split apart join it (the merge
    rules, the junction join); a merged object is re-encoded as one crop.
 6. `_object_cloud`: the winner's points (voxel-downsampled on request), their features,
@@ -121,7 +122,9 @@ def segment(
     With `category_check`, the winner must also look like the category the prompt names
     (see `CategoryCheck`), among the candidates that agree best with it
     (`SegmentConfig.select_agreement_ratio`), and so must each neighbour merged into it by
-    its score (`merge_same_category`).
+    its score (`merge_same_category`); this only when the prompt names a category the
+    vision model was trained on (`CategoryCheck.applies_to`), else the score and the
+    threshold alone decide.
 
     With `part_prompt` (the prompt names a part of an object: "the handle of the drill"),
     no piece joins the winner by its score: the winner is the piece that matches the part
@@ -236,9 +239,12 @@ def _selected(
     timings_s: dict[str, float],
 ) -> _Selected:
     """Score the candidates, choose the winner, refuse it below the threshold or failing
-    the category check (`NotFoundError`), and say who may join it by score."""
+    the category check (`NotFoundError`), and say who may join it by score. A prompt that
+    names no trained category is not checked (`CategoryCheck.applies_to`)."""
     with timed(timings_s, "pool"):
         scores, pooled = score_candidates(candidates, dense_crops, prompt, config)
+    if category_check is not None and not category_check.applies_to(prompt):
+        category_check = None  # a category the model never saw: the score alone decides
     judged = judge_candidates(category_check, prompt, pooled)
     best = choose_winner(scores, [a for a, _ in judged], threshold, config, category_check)
     check_found(scores, judged, best, threshold, category_check)

@@ -3,12 +3,15 @@
 The candidates come from a class-agnostic segmenter (`lensdff.perception.geometric`). Each
 is scored by the cosine between the prompt's text feature and its mask-pooled,
 unit-normalised crop features (`score_candidates`). The winner (`choose_winner`) is the best
-score or, with the library category check (`CategoryCheck`), the best score among the
-candidates that look like the category the prompt names; below the threshold, or failing
-the check, the view has no such object (`check_found` raises `NotFoundError`, carrying the
-best score, so the caller takes the next view). Pieces of the winner's object that
-clustering split apart join it (`merge_parts`): by their score (an occlusion split), unless
-the prompt names a part (`names_a_part`), or by nearness in 3D (a thin junction).
+score or, with the category check (`CategoryCheck`), the best score among the candidates
+that look like the category the prompt names. The check knows only the categories the
+vision model was trained on (`lensdff.perception.vocabulary`): a prompt that names another
+one (an untrained library category, a user catalogue object) is selected by its score
+alone. Below the threshold, or failing the check, the view has no such object
+(`check_found` raises `NotFoundError`, carrying the best score, so the caller takes the
+next view). Pieces of the winner's object that clustering split apart join it
+(`merge_parts`): by their score (an occlusion split), unless the prompt names a part
+(`names_a_part`), or by nearness in 3D (a thin junction).
 """
 
 from __future__ import annotations
@@ -27,8 +30,10 @@ from lensdff.perception.config import (
 )
 from lensdff.perception.geometric import Candidate, masks_touch, points_near
 from lensdff.perception.tunables import DEFAULT_CONFIG, SegmentConfig
+from lensdff.perception.vocabulary import Vocabulary, known_vocabulary
 from lensdff.shared.errors import BadRequestError, NotFoundError
 from lensdff.shared.sim.objects import default_library
+from lensdff.shared.sim.objects.library import ObjectLibrary
 
 
 def _softmax(logits: np.ndarray) -> np.ndarray:
@@ -42,19 +47,28 @@ class CategoryCheck:
 
     A cosine threshold alone lets a prompt for an absent object pick whatever the view
     holds (the best cluster always resembles some prompt a little). With a closed
-    vocabulary (the object library's category names), both sides become a distribution
-    over categories: the prompt's `softmax(captions @ prompt / text_temperature)` and
-    the winner's `softmax(captions @ pooled / vision_temperature)`; their inner product,
-    the chance that both name the same category, must reach `min_agreement`.
-    Paraphrases pass because the text model maps them near their category's caption.
+    vocabulary (the category names the vision model was trained on), both sides become a
+    distribution over categories: the prompt's `softmax(captions @ prompt /
+    text_temperature)` and the winner's `softmax(captions @ pooled / vision_temperature)`;
+    their inner product, the chance that both name the same category, must reach
+    `min_agreement`. Paraphrases pass because the text model maps them near their
+    category's caption.
     Chosen by measurement: docs/experiments/2026-12-13-perception-threshold-and-category-check.md.
+
+    The check applies to a prompt that names a trained category (`applies_to`): its
+    nearest naming caption (`naming_captions`: "a {x}" for every name and alias of the
+    trained categories, then of the library's other categories) is a trained category's
+    (`naming_trained`). Without naming captions (every known category is trained) it
+    applies to every prompt.
     """
 
-    names: tuple[str, ...]  # (R,) category names
+    names: tuple[str, ...]  # (R,) trained category names
     captions: np.ndarray  # (R, D) unit text features of "a {name}"
     text_temperature: float
     vision_temperature: float
     min_agreement: float
+    naming_captions: np.ndarray | None = None  # (K, D) unit text features of "a {x}"
+    naming_trained: tuple[bool, ...] = ()  # (K,) whether x names a trained category
 
     def __post_init__(self) -> None:
         if self.captions.ndim != 2 or len(self.captions) != len(self.names) or not self.names:
@@ -62,6 +76,19 @@ class CategoryCheck:
                 f"captions must be (R, D) with one row per name: {self.captions.shape} "
                 f"for {len(self.names)} names"
             )
+        if self.naming_captions is not None and (
+            self.naming_captions.ndim != 2 or len(self.naming_captions) != len(self.naming_trained)
+        ):
+            raise ValueError(
+                f"naming_captions must be (K, D) with one flag per row: "
+                f"{self.naming_captions.shape} for {len(self.naming_trained)} flags"
+            )
+
+    def applies_to(self, prompt: np.ndarray) -> bool:
+        """Whether `prompt (D,)` names a trained category (its nearest naming caption)."""
+        if self.naming_captions is None or all(self.naming_trained):
+            return True
+        return self.naming_trained[int(np.argmax(self.naming_captions @ prompt))]
 
     def judge(self, prompt: np.ndarray, pooled: np.ndarray) -> tuple[float, str]:
         """(agreement, the category `pooled (D,)` looks most like) for `prompt (D,)`."""
@@ -77,30 +104,65 @@ class CategoryCheck:
         return self.names[int(np.argmax(self.captions @ prompt))]
 
 
-def library_category_check(backend: VisionLanguageBackend) -> CategoryCheck:
-    """The category check against every name of the object library (user catalogues in
-    `LENSDFF_OBJECT_CATALOGUES` included), with the measured defaults."""
-    names = tuple(default_library().names())
+def library_category_check(
+    backend: VisionLanguageBackend, library: ObjectLibrary | None = None
+) -> CategoryCheck:
+    """The category check over the categories `backend` was trained on (its vocabulary;
+    for an open-vocabulary backend, every category of `library`), with the measured
+    defaults. `library` (default: `default_library()`, user catalogues in
+    `LENSDFF_OBJECT_CATALOGUES` included) supplies the names a prompt may name: one that
+    names a library category outside the vocabulary is not checked."""
+    library = default_library() if library is None else library
+    vocabulary = known_vocabulary(backend, library)
+    names = vocabulary.names()
+    untrained = [c for c in library if not vocabulary.knows(c.name)]
+    naming_captions = None
+    naming_trained: tuple[bool, ...] = ()
+    if untrained:
+        trained_texts = _naming_texts(vocabulary, library)
+        untrained_texts = [text for c in untrained for text in (c.name, *c.aliases)]
+        naming_captions = normalize(
+            backend.encode_text([f"a {text}" for text in trained_texts + untrained_texts])
+        )
+        naming_trained = (True,) * len(trained_texts) + (False,) * len(untrained_texts)
     return CategoryCheck(
         names=names,
         captions=normalize(backend.encode_text([f"a {name}" for name in names])),
         text_temperature=CATEGORY_TEXT_TEMPERATURE,
         vision_temperature=CATEGORY_VISION_TEMPERATURE,
         min_agreement=CATEGORY_MIN_AGREEMENT,
+        naming_captions=naming_captions,
+        naming_trained=naming_trained,
     )
 
 
+def _naming_texts(vocabulary: Vocabulary, library: ObjectLibrary) -> list[str]:
+    """Every name of the trained categories: theirs, their trained aliases, and the
+    library's aliases of them (a held-out alias still names its category)."""
+    texts: list[str] = []
+    for category in vocabulary.categories:
+        texts += [category.name, *category.aliases]
+        if category.name in library:
+            texts += list(library.category(category.name).aliases)
+    return list(dict.fromkeys(texts))
+
+
 # ---- part prompts ----------------------------------------------------------------------------
-def library_part_names() -> frozenset[str]:
-    """The named parts of the library's objects that have more than one ("handle",
-    "ear cups"; user catalogues in `LENSDFF_OBJECT_CATALOGUES` included)."""
-    library = default_library()
-    names: set[str] = set()
-    for name in library.names():
-        parts = library.build(name).part_names
-        if len(parts) > 1:
-            names.update(part.lower() for part in parts)
-    return frozenset(names)
+def library_part_names(library: ObjectLibrary | None = None) -> frozenset[str]:
+    """The named parts of `library`'s objects (default: `default_library()`, user
+    catalogues in `LENSDFF_OBJECT_CATALOGUES` included) that have more than one
+    ("handle", "ear cups")."""
+    library = default_library() if library is None else library
+    return Vocabulary.of_library(library).part_names()
+
+
+def known_part_names(
+    backend: VisionLanguageBackend, library: ObjectLibrary | None = None
+) -> frozenset[str]:
+    """The part names a part prompt may name for `backend`: those of its trained
+    vocabulary; for an open-vocabulary backend, those of `library` (`library_part_names`)."""
+    library = default_library() if library is None else library
+    return known_vocabulary(backend, library).part_names()
 
 
 @cache

@@ -5,8 +5,9 @@ Verbs (contracts in `lensdff.shared.verbs`):
 - `perceive`: one view + prompt -> the prompted object's cloud with raw per-point vision
   features (float16 on the wire), its mask and box, the prompt's language feature, the
   score of every candidate and the time per stage; `not_found` (with the best score) when
-  no object in the view matches the prompt well enough (or, with the category check, the
-  best one looks like another library category), so the caller takes the next view.
+  no object in the view matches the prompt well enough (or, with the category check and a
+  prompt naming a category the vision model was trained on, the best one looks like
+  another trained category), so the caller takes the next view.
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ from lensdff.perception.backend import VisionLanguageBackend, load_backend
 from lensdff.perception.config import PerceptionConfig, add_perception_arguments
 from lensdff.perception.geometric import make_segmenter
 from lensdff.perception.segment import segment
-from lensdff.perception.select import library_category_check, library_part_names, names_a_part
+from lensdff.perception.select import known_part_names, library_category_check, names_a_part
+from lensdff.perception.vocabulary import trained_vocabulary
 from lensdff.shared.config import RuntimeSettings
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.messages import (
@@ -57,7 +59,7 @@ class PerceptionService(Service):
             self.config.backend, self.config.weights, self.config.device
         )
         self.segmenter = make_segmenter(self.config.segmenter)
-        self.part_names = library_part_names()
+        self.part_names = known_part_names(self.backend)
         self.category_check = (
             library_category_check(self.backend) if self.config.checks_category else None
         )
@@ -82,12 +84,14 @@ class PerceptionService(Service):
             "feature_dim": str(self.backend.feature_dim),
             "device": self.backend.device,
             "segmenter": self.config.segmenter,
-            "category_check": (
-                f"on ({len(self.category_check.names)} library names)"
-                if self.category_check is not None
-                else "off"
-            ),
+            "category_check": self._category_check_line(),
         }
+
+    def _category_check_line(self) -> str:
+        if self.category_check is None:
+            return "off"
+        known = "trained categories" if trained_vocabulary(self.backend) else "library names"
+        return f"on ({len(self.category_check.names)} {known})"
 
     def embed_text(self, request: TextRequest) -> TextFeatures:
         prompts = [check_prompt(p) for p in request.prompts]

@@ -1,5 +1,6 @@
 """Training captions: object captions from category names, aliases and colours, part
-captions from the library's part names; all embedded once by the frozen MiniLM."""
+captions from the library's part names; all embedded once by the frozen MiniLM. What they
+name is the trained vocabulary (`CaptionBank.vocabulary`), written into the weights file."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from typing import Any
 import numpy as np
 from lensdff.perception.embedded import embed_texts
 from lensdff.perception.evaluation import HELD_OUT_PARAPHRASES
+from lensdff.perception.vocabulary import TrainedCategory, Vocabulary
 from lensdff.shared.sim import default_library
 from lensdff.shared.sim.objects import normalise_name
 from lensdff.shared.sim.objects.colours import PALETTE
@@ -47,12 +49,14 @@ class CaptionBank:
 
     Object captions: `object_category[j]` (index into `categories`), `object_colour[j]`
     (index into `colours`, -1 when the caption names no colour). Part captions:
-    `part_key[j]` indexes `part_keys` ((category, part) pairs).
+    `part_key[j]` indexes `part_keys` ((category, part) pairs). `aliases[c]`: the aliases
+    the captions of `categories[c]` use.
     """
 
     categories: list[str]
     colours: list[str]
     part_keys: list[tuple[str, str]]
+    aliases: list[tuple[str, ...]] = field(default_factory=list)
     object_texts: list[str] = field(default_factory=list)
     object_category: list[int] = field(default_factory=list)
     object_colour: list[int] = field(default_factory=list)
@@ -60,6 +64,19 @@ class CaptionBank:
     part_key: list[int] = field(default_factory=list)
     object_embeddings: np.ndarray | None = None  # (M, 384) float32
     part_embeddings: np.ndarray | None = None  # (Q, 384) float32
+
+    def vocabulary(self) -> Vocabulary:
+        """The categories, aliases and part names these captions name."""
+        return Vocabulary(
+            tuple(
+                TrainedCategory(
+                    name=name,
+                    aliases=self.aliases[c] if c < len(self.aliases) else (),
+                    parts=tuple(part for owner, part in self.part_keys if owner == name),
+                )
+                for c, name in enumerate(self.categories)
+            )
+        )
 
 
 def _content_words(text: str) -> set[str]:
@@ -75,14 +92,16 @@ def training_aliases(category: str, aliases: Sequence[str]) -> list[str]:
 
 
 def build_caption_bank() -> CaptionBank:
-    """All training captions of the default library (texts only; see `embed_caption_bank`)."""
+    """All training captions of the default library's "train" categories (texts only; see
+    `embed_caption_bank`): validation and held-out categories are never captioned."""
     library = default_library()
-    categories = library.names()
+    categories = library.names(split="train")
     colours = list(PALETTE)
     part_keys: list[tuple[str, str]] = []
     bank = CaptionBank(categories, colours, part_keys)
-    for ci, category in enumerate(library):
+    for ci, category in enumerate(library.category(name) for name in categories):
         names = [category.name] + training_aliases(category.name, category.aliases)
+        bank.aliases.append(tuple(names[1:]))
         for name in names:
             for template in OBJECT_TEMPLATES_PLAIN:
                 bank.object_texts.append(template.format(name=name, name_article=article(name)))

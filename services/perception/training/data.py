@@ -53,7 +53,7 @@ def _scene_samples(job: tuple[int, TrainingConfig, int, int]) -> dict[str, np.nd
     scene_seed, config, max_parts, input_px = job
     architecture = EncoderArchitecture(input_px=input_px)
     library = default_library()
-    categories = library.names()
+    categories = library.names(split="train")  # the caption bank's categories
     colours = list(PALETTE)
     rng = np.random.default_rng(scene_seed)
     out: dict[str, list[Any]] = {k: [] for k in ("crops", "ow", "pw", "pk", "cat", "col", "view")}
@@ -140,7 +140,8 @@ def generate_training_data(
     draw different scenes and none is below `TRAINING_SEED_MIN`.
     """
     max_parts = max(
-        len(default_library().build(c, 0).part_names) for c in default_library().names()
+        len(default_library().build(c, 0).part_names)
+        for c in default_library().names(split="train")
     )
     seeds = [TRAINING_SEED_MIN + seed * 10_000 + k for k in range(config.n_scenes)]
     jobs = [(s, config, max_parts, architecture.input_px) for s in seeds]

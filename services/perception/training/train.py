@@ -239,16 +239,25 @@ def train_vision(
         "config": asdict(config),
         **summary,
     }
+    vocabulary = bank.vocabulary()  # what the captions named: the backend's category check
     save_weights(
-        Path(out_path), encoder, caption_version=CAPTION_VERSION, training=_jsonable(metrics)
+        Path(out_path),
+        encoder,
+        caption_version=CAPTION_VERSION,
+        vocabulary=vocabulary,
+        training=_jsonable(metrics),
     )
     if evaluate:
-        backend = EmbeddedBackend(encoder, text_model)
+        backend = EmbeddedBackend(encoder, text_model, vocabulary=vocabulary)
         eval_start = time.monotonic()
         metrics["held_out"] = evaluate_held_out(backend, config)
         metrics["eval_s"] = round(time.monotonic() - eval_start, 1)
         save_weights(
-            Path(out_path), encoder, caption_version=CAPTION_VERSION, training=_jsonable(metrics)
+            Path(out_path),
+            encoder,
+            caption_version=CAPTION_VERSION,
+            vocabulary=vocabulary,
+            training=_jsonable(metrics),
         )
     log.info("saved %s (%.1f MB)", out_path, Path(out_path).stat().st_size / 1e6)
     return metrics
