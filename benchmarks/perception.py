@@ -24,6 +24,12 @@ The trials are those of the one perception evaluation
 
 Last line: `select_acc_named=… select_acc_paraphrase=… absent_accepted=…
 absent_accepted_no_check=… part_acc=… view_ms_median=…`.
+
+    python benchmarks/perception.py --open-set-validation 40
+
+measures instead the open-set rule for prompts that name an untrained category
+(docs/experiments/2026-12-24-perception-open-set-rule.md) on the "validation" categories
+in the first N validation scenes only, never a "held_out" one.
 """
 
 from __future__ import annotations
@@ -32,7 +38,9 @@ import argparse
 import statistics
 import sys
 
+import numpy as np
 import torch
+from lensdff.perception.backend import VisionLanguageBackend, normalize
 from lensdff.perception.config import DEFAULT_THRESHOLDS
 from lensdff.perception.embedded import load_embedded_backend
 from lensdff.perception.evaluation import (
@@ -42,7 +50,20 @@ from lensdff.perception.evaluation import (
     evaluate_perception,
     held_out_prompt_set,
 )
-from lensdff.perception.select import library_category_check
+from lensdff.perception.features import crop_box, encode_boxes
+from lensdff.perception.geometric import make_segmenter, validate_view
+from lensdff.perception.select import CategoryCheck, library_category_check, score_candidates
+from lensdff.perception.tunables import DEFAULT_CONFIG
+from lensdff.shared.sim import (
+    build_world,
+    default_library,
+    direct_client,
+    make_scene,
+    render_ground_truth_mask,
+    render_observation,
+    test_views,
+)
+from lensdff.shared.sim.objects.splits import VALIDATION_SCENE_SEEDS, open_set_objects
 
 PART_SEEDS = range(50001, 50021)
 
@@ -57,11 +78,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--no-category-check", action="store_true", help="the cosine threshold alone"
     )
+    parser.add_argument(
+        "--open-set-validation",
+        type=int,
+        default=0,
+        metavar="N",
+        help="measure the open-set rule on the first N validation scenes instead",
+    )
     args = parser.parse_args(argv)
     assert args.scenes < TRAINING_SEED_MIN
     torch.set_num_threads(args.threads)
     backend = load_embedded_backend()
     threshold = args.threshold
+    if args.open_set_validation:
+        seeds = VALIDATION_SCENE_SEEDS[: args.open_set_validation]
+        open_set_validation(backend, library_category_check(backend), seeds, threshold)
+        return 0
     check = None if args.no_category_check else library_category_check(backend)
     evaluation = evaluate_perception(
         backend,
@@ -122,6 +154,70 @@ def main(argv: list[str] | None = None) -> int:
         f"part_acc={evaluation.part_rate:.3f} view_ms_median={median_ms:.1f}"
     )
     return 0
+
+
+def open_set_validation(
+    backend: VisionLanguageBackend, check: CategoryCheck, seeds: range, threshold: float
+) -> None:
+    """Validation selection and absent acceptance of two rules for prompts naming a
+    "validation" category (the check skips them): the score and threshold alone, and the
+    best candidate no trained category claims more strongly than the prompt (its cosine
+    with the prompt at least its cosine with every trained caption). One view per scene
+    (the validation object's first wrist view); the winner is judged before merging."""
+    names = default_library().names(split="validation")
+    segmenter = make_segmenter("geometric")
+    rules = ("similarity", "unclaimed")
+    hits = dict.fromkeys(rules, 0)
+    accepted = dict.fromkeys(rules, 0)
+    present = absent = skipped = 0
+    for seed in seeds:
+        objects = open_set_objects(seed, "validation")
+        scene = make_scene(seed, objects)
+        target = next(o.name for o in scene.objects if o.category == objects[0])
+        with direct_client() as client_id:
+            build_world(scene, client_id)
+            T_world_camera = test_views(scene, target)[0]
+            observation = render_observation(client_id, T_world_camera)
+            truth = render_ground_truth_mask(client_id, T_world_camera).mask(target)
+        view = validate_view(
+            observation.rgb, observation.depth_m, observation.K, observation.T_world_camera
+        )
+        candidates = segmenter.candidates(view, {})
+        height, width = view.shape
+        boxes = [crop_box(c.bbox_xyxy, height, width, DEFAULT_CONFIG) for c in candidates]
+        dense = encode_boxes(backend, view.rgb, boxes)
+        for name in names:
+            prompt = normalize(backend.encode_text([f"the {name}"])[0])
+            skipped += not check.applies_to(prompt)
+            scores, pooled = score_candidates(candidates, dense, prompt, DEFAULT_CONFIG)
+            claims = [float(np.max(check.captions @ p)) for p in pooled]
+            above = [i for i, score in enumerate(scores) if score >= threshold]
+            winners = {
+                "similarity": max(above, key=scores.__getitem__, default=None),
+                "unclaimed": max(
+                    (i for i in above if scores[i] >= claims[i]),
+                    key=scores.__getitem__,
+                    default=None,
+                ),
+            }
+            if name == objects[0]:
+                present += 1
+                for rule, winner in winners.items():
+                    if winner is not None:
+                        mask = candidates[winner].mask
+                        hits[rule] += int((mask & truth).sum() / (mask | truth).sum() >= 0.5)
+            else:
+                absent += 1
+                for rule, winner in winners.items():
+                    accepted[rule] += int(winner is not None)
+    print(f"validation scenes {seeds.start}..{seeds.stop - 1}, categories {', '.join(names)}")
+    print(f"category check skipped for {skipped} of {present + absent} prompts")
+    for rule in rules:
+        print(
+            f"{rule}: validation selection {hits[rule]}/{present} = "
+            f"{hits[rule] / max(present, 1):.3f}; absent accepted {accepted[rule]}/{absent} = "
+            f"{accepted[rule] / max(absent, 1):.3f}"
+        )
 
 
 if __name__ == "__main__":
