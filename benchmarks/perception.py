@@ -25,6 +25,16 @@ The trials are those of the one perception evaluation
 Last line: `select_acc_named=… select_acc_paraphrase=… absent_accepted=…
 absent_accepted_no_check=… part_acc=… view_ms_median=…`.
 
+    python benchmarks/perception.py --heldout 80
+
+adds to the run above the "held_out" categories, which are for reporting only
+(docs/perception.md): in the first N held-out scenes (`HELD_OUT_SCENE_SEEDS`, a held-out
+object among two train ones, `open_set_objects(seed, "held_out")`), the held-out object's
+view only, named prompts for it ("the {name}", "a {colour} {name}") and "the {name}" for
+every other held-out category, which is absent. Last line: `select_acc_named=…
+select_acc_paraphrase=… absent_accept=… select_acc_heldout=… absent_accept_heldout=…
+heldout_prompts=…` (the trained figures as above; `heldout_prompts` counts the named ones).
+
     python benchmarks/perception.py --open-set-validation 40
 
 measures instead the open-set rule for prompts that name an untrained category
@@ -54,6 +64,7 @@ from lensdff.perception.features import crop_box, encode_boxes
 from lensdff.perception.geometric import make_segmenter, validate_view
 from lensdff.perception.select import CategoryCheck, library_category_check, score_candidates
 from lensdff.perception.tunables import DEFAULT_CONFIG
+from lensdff.shared.messages import Scene
 from lensdff.shared.sim import (
     build_world,
     default_library,
@@ -63,7 +74,11 @@ from lensdff.shared.sim import (
     render_observation,
     test_views,
 )
-from lensdff.shared.sim.objects.splits import VALIDATION_SCENE_SEEDS, open_set_objects
+from lensdff.shared.sim.objects.splits import (
+    HELD_OUT_SCENE_SEEDS,
+    VALIDATION_SCENE_SEEDS,
+    open_set_objects,
+)
 
 PART_SEEDS = range(50001, 50021)
 
@@ -85,6 +100,13 @@ def main(argv: list[str] | None = None) -> int:
         metavar="N",
         help="measure the open-set rule on the first N validation scenes instead",
     )
+    parser.add_argument(
+        "--heldout",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also report the held-out categories on the first N held-out scenes",
+    )
     args = parser.parse_args(argv)
     assert args.scenes < TRAINING_SEED_MIN
     torch.set_num_threads(args.threads)
@@ -95,11 +117,25 @@ def main(argv: list[str] | None = None) -> int:
         open_set_validation(backend, library_category_check(backend), seeds, threshold)
         return 0
     check = None if args.no_category_check else library_category_check(backend)
+    selection = SegmentSelection(threshold=threshold, category_check=check)
+    trained = trained_figures(backend, args.scenes, selection)
+    if args.heldout:
+        heldout = held_out_figures(backend, HELD_OUT_SCENE_SEEDS[: args.heldout], selection)
+        print(" ".join(f"{name}={value}" for name, value in {**trained, **heldout}.items()))
+    return 0
+
+
+def trained_figures(
+    backend: VisionLanguageBackend, scenes: int, selection: SegmentSelection
+) -> dict[str, str]:
+    """The acceptance run on seeds 1..`scenes` (module docstring), printed; its named,
+    paraphrase and absent figures, formatted as printed."""
+    threshold, check = selection.threshold, selection.category_check
     evaluation = evaluate_perception(
         backend,
-        range(1, args.scenes + 1),
+        range(1, scenes + 1),
         PART_SEEDS,
-        selection=SegmentSelection(threshold=threshold, category_check=check),
+        selection=selection,
         prompts=held_out_prompt_set(PROMPT_KINDS, absent_names=backend.vocabulary.names()),
     )
     hits = {kind: [t.hit for t in evaluation.of(kind)] for kind in PROMPT_KINDS}
@@ -153,7 +189,58 @@ def main(argv: list[str] | None = None) -> int:
         f"select_acc_named={named:.3f} select_acc_paraphrase={paraphrase:.3f} "
         f"part_acc={evaluation.part_rate:.3f} view_ms_median={median_ms:.1f}"
     )
-    return 0
+    return {
+        "select_acc_named": f"{named:.3f}",
+        "select_acc_paraphrase": f"{paraphrase:.3f}",
+        "absent_accept": f"{absent:.3f}",
+    }
+
+
+def held_out_figures(
+    backend: VisionLanguageBackend, seeds: range, selection: SegmentSelection
+) -> dict[str, str]:
+    """Selection of the "held_out" categories and acceptance of absent ones in the held-out
+    `seeds` (module docstring), printed with the selection per category; formatted as printed.
+    Reported only: nothing is chosen on these figures (docs/perception.md)."""
+    names = default_library().names(split="held_out")
+    category = {seed: open_set_objects(seed, "held_out")[0] for seed in seeds}
+    every = held_out_prompt_set(("named", "absent"), absent_names=names)
+
+    def prompts(
+        seed: int, scene: Scene, target: str, target_category: str, colour: str
+    ) -> dict[str, list[str]]:
+        """The held-out object's prompts; none for the train objects beside it."""
+        if target_category != category[seed]:
+            return {}
+        return every(seed, scene, target, target_category, colour)
+
+    evaluation = evaluate_perception(
+        backend,
+        seeds,
+        selection=selection,
+        prompts=prompts,
+        scene_objects=lambda seed: open_set_objects(seed, "held_out"),
+    )
+    named, absent = evaluation.of("named"), evaluation.of("absent")
+    selected = evaluation.rate("named")
+    accepted = evaluation.rate("absent")
+    print(f"held-out scenes {seeds.start}..{seeds.stop - 1}, categories {', '.join(names)}")
+    print(
+        f"held-out selection:          {100 * selected:.1f} % of {len(named)} prompts "
+        f"({evaluation.not_found('named')} not found at threshold {selection.threshold})"
+    )
+    print(f"held-out absent accepted:    {100 * accepted:.1f} % of {len(absent)} prompts")
+    print("held-out selection by category (hits/prompts, not found):")
+    for name in names:
+        trials = [t for t in named if category[t.seed] == name]
+        hits = sum(t.hit for t in trials)
+        missing = sum(t.not_found for t in trials)
+        print(f"  {name}: {hits}/{len(trials)}, {missing} not found")
+    return {
+        "select_acc_heldout": f"{selected:.3f}",
+        "absent_accept_heldout": f"{accepted:.3f}",
+        "heldout_prompts": str(len(named)),
+    }
 
 
 def open_set_validation(

@@ -333,19 +333,22 @@ def evaluate_perception(
     *,
     selection: Selection | None = None,
     prompts: PromptSet | None = None,
+    scene_objects: Callable[[int], Sequence[str]] | None = None,
     part_padding_fraction: float = DEFAULT_CONFIG.crop_pad_fraction,
     part_min_pad_px: int = DEFAULT_CONFIG.crop_pad_min_px,
     show_progress: bool = True,
 ) -> PerceptionEvaluation:
     """Selection trials over the held-out `scene_seeds` and the part check over `part_seeds`
     (module docstring). `selection` defaults to `GroundTruthSelection()`, `prompts` to
-    named and paraphrase prompts (`held_out_prompt_set`). Seeds must be held out."""
+    named and paraphrase prompts (`held_out_prompt_set`); `scene_objects(seed)` names a
+    scene's objects (such as `open_set_objects(seed, "held_out")`), by default three "train"
+    categories drawn by the seed. Seeds must be held out."""
     if any(s >= TRAINING_SEED_MIN for s in list(scene_seeds) + list(part_seeds)):
         raise BadRequestError(f"held-out seeds must be below {TRAINING_SEED_MIN}")
     selection = selection or GroundTruthSelection()
     prompts = prompts or held_out_prompt_set(("named", "paraphrase"))
     trials: list[Trial] = []
-    for view, scene in _held_out_views(scene_seeds, show_progress):
+    for view, scene in _held_out_views(scene_seeds, show_progress, scene_objects):
         state = selection.prepare(view, backend)
         if state is None:
             continue
@@ -363,13 +366,16 @@ def evaluate_perception(
 
 
 def _held_out_views(
-    scene_seeds: Sequence[int], show_progress: bool
+    scene_seeds: Sequence[int],
+    show_progress: bool,
+    scene_objects: Callable[[int], Sequence[str]] | None = None,
 ) -> Iterator[tuple[HeldOutView, Scene]]:
     """Each target's first wrist view of each 3-object scene (scenes that do not fit on
     the table are skipped)."""
     for seed in tqdm(scene_seeds, desc="held-out scenes", disable=not show_progress):
+        objects = None if scene_objects is None else list(scene_objects(int(seed)))
         try:
-            scene = make_scene(int(seed), n_objects=3)
+            scene = make_scene(int(seed), objects, n_objects=3)
         except SceneError:  # three objects that do not fit on the table
             continue
         with direct_client() as client_id:
