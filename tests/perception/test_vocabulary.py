@@ -54,31 +54,9 @@ from lensdff.shared.sim import build_world, direct_client, make_scene, render_ob
 from lensdff.shared.sim.camera import test_views
 from lensdff.shared.sim.objects.library import ObjectLibrary
 
-BUILTIN_23 = (
-    "mug",
-    "soup can",
-    "potted meat can",
-    "mustard bottle",
-    "water bottle",
-    "sugar box",
-    "cracker box",
-    "jello box",
-    "gum package",
-    "bowl",
-    "pitcher",
-    "frying pan",
-    "hammer",
-    "spatula",
-    "screwdriver",
-    "drill",
-    "dustpan",
-    "banana",
-    "strawberry",
-    "plum",
-    "apple",
-    "teddy bear",
-    "headphones",
-)
+# The library's train split: the categories the shipped (captions-v1) weights saw, which
+# tests/sim pins name by name.
+BUILTIN_23 = tuple(ObjectLibrary.builtin().names(split="train"))
 
 
 @pytest.fixture(scope="module")
