@@ -19,9 +19,9 @@ import numpy as np
 from lensdff.planner.config import DEFAULT_CONFIG, PlannerConfig
 from lensdff.planner.hand_points import pushed_target
 from lensdff.planner.obstacles import obstacle_points
-from lensdff.planner.optimize import DemoGrasp, PlannedGrasp, optimize
+from lensdff.planner.optimize import DemoGrasp, PlannedGrasp, initial_grasps, optimize
 from lensdff.planner.ranking import ranked
-from lensdff.planner.sampler import check_primitive, sample_grasps
+from lensdff.planner.sampler import check_primitive
 from lensdff.shared import messages
 from lensdff.shared.errors import BadRequestError, NotFoundError
 from lensdff.shared.grasping.features import FeatureField
@@ -92,15 +92,7 @@ def sample_only(
     if not isinstance(test_field, FeatureField):
         raise BadRequestError(f"test_field must be a FeatureField, got {type(test_field).__name__}")
     primitive = check_primitive(primitive)
-    grasps = sample_grasps(
-        test_field.points,
-        test_field.normals,
-        primitive,
-        config.n_init,
-        rng=config.seed,
-        config=config.sampler,
-        table_z=table_z,
-    )
+    grasps = initial_grasps(test_field, primitive, config, table_z)
     closed = primitive_mapping(primitive).closed_joints
     target = pushed_target(primitive, closed, config.contact_push_rad)
     return [

@@ -325,6 +325,22 @@ def energy_terms(objective: Objective, state: LoopState, refresh: bool) -> dict[
     return {"energy": energy, "e_feat": e_feat, "e_norm": e_norm, "e_collision": e_collision}
 
 
+def initial_grasps(
+    test_field: FeatureField, primitive: Primitive, config: PlannerConfig, table_z: float | None
+) -> SampledGrasps:
+    """The normal-based initial grasps of the test cloud: `config.n_init` of them, drawn
+    with the planner's seed and sampler settings (`sampler.sample_grasps`)."""
+    return sample_grasps(
+        test_field.points,
+        test_field.normals,
+        primitive,
+        config.n_init,
+        rng=config.seed,
+        config=config.sampler,
+        table_z=table_z,
+    )
+
+
 def optimize(
     demo_field: FeatureField,
     demo_grasp: DemoGrasp,
@@ -347,15 +363,7 @@ def optimize(
     """
     primitive = _check_inputs(demo_field, test_field, demo_grasp, primitive)
     if initial is None:
-        initial = sample_grasps(
-            test_field.points,
-            test_field.normals,
-            primitive,
-            config.n_init,
-            rng=config.seed,
-            config=config.sampler,
-            table_z=table_z,
-        )
+        initial = initial_grasps(test_field, primitive, config, table_z)
     elif initial.primitive != primitive:
         raise BadRequestError(f"initial grasps are {initial.primitive!r}, not {primitive!r}")
     threads = torch.get_num_threads()
