@@ -6,6 +6,12 @@ refused (a misspelt field is a `bad_request`, not silently ignored). Array field
 their dtype, shape and frame; see `arrays.py` for what is checked and `codec.py` for how
 they travel.
 
+Every float, scalar or array, is finite: `Part` refuses NaN and ±inf in every float
+field (also inside lists and maps, and a JSON number such as 1e400 that parses to inf),
+and every float array type below is `finite=True`. Physical quantities also have ranges
+(the `MAX_*` constants and the annotated scalar types below); each range is in the
+field's JSON Schema description (`lensdff schema`).
+
 Frames: `*_world` is the world (table) frame, z up, metres; `T_a_b` maps points in frame b
 to frame a (`p_a = T_a_b @ p_b`); cameras use the OpenCV convention (x right, y down,
 z forward).
@@ -44,6 +50,52 @@ Mask = Annotated[np.ndarray, ArraySpec("bool", ("H", "W"))]
 
 ROTATION_TOLERANCE = 1e-4  # max |R^T R - I| entry accepted for a rigid transform
 
+# ---- scalar types: finite (every Part) and ranged -------------------------------------
+MAX_TIMESTAMP_S = 1e10  # Unix seconds: up to the year 2286
+MAX_DURATION_S = 86_400.0  # one day: a request's timing, a trial's hold time
+MAX_ABS_ENERGY = 1e12  # optimisation energies are O(1)..O(1e3); this only refuses absurd ones
+MAX_ABS_TABLE_Z_M = 10.0  # a support plane further than 10 m from the world origin is a mistake
+# Cosines computed from float16/float32 features may pass +-1 by rounding.
+COSINE_TOLERANCE = 1e-3
+
+TimestampS = Annotated[
+    float,
+    Field(ge=0, le=MAX_TIMESTAMP_S, description=f"Unix time, seconds, 0 to {MAX_TIMESTAMP_S:g}"),
+]
+DurationS = Annotated[
+    float, Field(ge=0, le=MAX_DURATION_S, description=f"seconds, 0 to {MAX_DURATION_S:g}")
+]
+UptimeS = Annotated[
+    float, Field(ge=0, le=MAX_TIMESTAMP_S, description=f"seconds, 0 to {MAX_TIMESTAMP_S:g}")
+]
+Energy = Annotated[
+    float,
+    Field(
+        ge=-MAX_ABS_ENERGY,
+        le=MAX_ABS_ENERGY,
+        description=f"optimisation energy, lower is better, within +-{MAX_ABS_ENERGY:g}",
+    ),
+]
+TableZM = Annotated[
+    float,
+    Field(
+        ge=-MAX_ABS_TABLE_Z_M,
+        le=MAX_ABS_TABLE_Z_M,
+        description=f"world z of the support plane, metres, within +-{MAX_ABS_TABLE_Z_M:g}",
+    ),
+]
+Cosine = Annotated[
+    float,
+    Field(
+        ge=-1 - COSINE_TOLERANCE,
+        le=1 + COSINE_TOLERANCE,
+        description=f"a cosine, -1 to 1 (+-{COSINE_TOLERANCE:g} for rounding)",
+    ),
+]
+Tau = Annotated[float, Field(ge=-1, le=1, description="Eq. 2 threshold on a cosine, -1 to 1")]
+Fraction = Annotated[float, Field(ge=0, le=1, description="a fraction, 0 to 1")]
+VoxelM = Annotated[float, Field(gt=0, le=0.1, description="voxel edge, metres, over 0 to 0.1")]
+
 
 def check_rigid(T: np.ndarray, name: str) -> np.ndarray:
     """A homogeneous rigid transform: orthonormal right-handed rotation, last row 0 0 0 1."""
@@ -58,7 +110,8 @@ def check_rigid(T: np.ndarray, name: str) -> np.ndarray:
 class Part(BaseModel):
     """A building block of messages (not sent on its own)."""
 
-    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
+    # allow_inf_nan=False: NaN and +-inf in any float field are a `bad_request` naming it.
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True, allow_inf_nan=False)
 
 
 class Message(Part):
@@ -85,7 +138,7 @@ class Observation(Part):
     depth_m: DepthImage  # metres along the optical axis; 0 where the sensor has no return
     K: Intrinsics  # pinhole intrinsics, pixels
     T_world_camera: Pose
-    stamp_s: float | None = None
+    stamp_s: TimestampS | None = None
 
     @model_validator(mode="after")
     def _consistent(self) -> Observation:
@@ -173,8 +226,8 @@ class Grasp(Part):
     T_world_palm: Pose
     joints_pre_rad: JointVector
     joints_target_rad: JointVector
-    energy: float | None = None  # total optimisation energy (lower is better)
-    energy_terms: dict[str, float] = Field(default_factory=dict)  # e.g. feat, norm, collision
+    energy: Energy | None = None  # total optimisation energy (lower is better)
+    energy_terms: dict[str, Energy] = Field(default_factory=dict)  # e.g. feat, norm, collision
     demo_id: str | None = None
 
     @model_validator(mode="after")
@@ -190,8 +243,8 @@ class SceneObject(Part):
     category: str = Field(min_length=1, max_length=128)
     seed: int = 0  # the generator's size/colour variation
     T_world_object: Pose
-    mass_kg: float = Field(gt=0, le=100)
-    friction: float = Field(gt=0, le=10)
+    mass_kg: float = Field(gt=0, le=100, description="kilograms, over 0 to 100")
+    friction: float = Field(gt=0, le=10, description="Coulomb coefficient, over 0 to 10")
 
     @model_validator(mode="after")
     def _rigid(self) -> SceneObject:
@@ -204,14 +257,16 @@ class Scene(Part):
 
     scene_id: str = Field(min_length=1, max_length=128)
     seed: int
-    table_height_m: float = Field(ge=0, le=2)
+    table_height_m: float = Field(
+        ge=0, le=2, description="world z of the table top, metres, 0 to 2"
+    )
     objects: list[SceneObject] = Field(max_length=16)
 
 
 class GraspResult(Part):
     """The outcome of one simulated grasp trial."""
 
-    held_s: float = Field(ge=0)
+    held_s: DurationS
     held_over_s: dict[str, bool]  # "0", "1", "2", "3" -> held longer than that many seconds
     contacts_at_gravity: int = Field(ge=0)
     pregrasp_penetration: bool  # into the table or another object, beyond the tolerance
@@ -228,7 +283,7 @@ class DemoSummary(Part):
     backend: str
     feature_dim: int
     num_points: int | None = None
-    created_s: float
+    created_s: TimestampS
     # `lensdff tune demos`: of `validation_grasps` grasps planned with this demo on the
     # validation objects, `validation_held` held > 3 s; None until validated.
     validation_held: int | None = None
@@ -245,7 +300,7 @@ class Health(Message):
     instance_id: str
     version: str
     status: Literal["ok", "degraded"]
-    uptime_s: float
+    uptime_s: UptimeS
     pid: int
     prefix: str
     verbs: list[str]
@@ -262,7 +317,12 @@ class PingRequest(Message):
     """Diagnostics: the service echoes `payload`, after `delay_s` (to test timeouts)."""
 
     payload: Bytes1D = Field(default_factory=lambda: np.zeros(0, np.uint8))
-    delay_s: float = Field(default=0.0, ge=0.0, le=MAX_PING_DELAY_S)
+    delay_s: float = Field(
+        default=0.0,
+        ge=0.0,
+        le=MAX_PING_DELAY_S,
+        description=f"seconds, 0 to {MAX_PING_DELAY_S:g}",
+    )
 
 
 class PingReply(Message):
@@ -315,7 +375,7 @@ class PerceiveRequest(Message):
 
     observation: Observation
     prompt: Prompt
-    voxel_m: float | None = Field(default=None, gt=0, le=0.1)  # output cloud downsampling
+    voxel_m: VoxelM | None = None  # output cloud downsampling
 
 
 class PerceiveReply(Message):
@@ -324,9 +384,9 @@ class PerceiveReply(Message):
     mask: Mask  # (H, W) the object's pixels in the view
     bbox_xyxy: tuple[int, int, int, int]
     language_feature: FeatureVector  # the prompt's text feature, (D,), unit norm
-    score: float  # cosine of the chosen cluster's pooled feature with the prompt
-    candidate_scores: list[float]  # every cluster's score, best first
-    timings_s: dict[str, float] = Field(default_factory=dict)
+    score: Cosine  # cosine of the chosen cluster's pooled feature with the prompt
+    candidate_scores: list[Cosine]  # every cluster's score, best first
+    timings_s: dict[str, DurationS] = Field(default_factory=dict)
 
 
 class DemoAddRequest(Message):
@@ -339,7 +399,7 @@ class DemoAddRequest(Message):
     language_feature: FeatureVector  # the demo prompt's text feature, (D,)
     views: list[ObjectCloud] = Field(min_length=1, max_length=32)
     grasp: Grasp
-    voxel_m: float | None = Field(default=None, gt=0, le=0.1)
+    voxel_m: VoxelM | None = None
 
 
 class DemoAddReply(Message):
@@ -396,12 +456,12 @@ class TauRequest(Message):
     (`tau` null) or set it (`lensdff tune tau`), from the next `field` request on."""
 
     backend: str = Field(min_length=1, max_length=512)
-    tau: float | None = Field(default=None, ge=-1.0, le=1.0, allow_inf_nan=False)
+    tau: Tau | None = None
 
 
 class TauReply(Message):
     backend: str  # the key the threshold is stored under (`clip` for every CLIP backend)
-    tau: float
+    tau: Tau
     tuned: bool  # set by `lensdff tune tau` (else the backend's configured default)
 
 
@@ -416,8 +476,8 @@ class FieldRequest(Message):
     demo_id: DemoId | None = None  # skip retrieval and use this demo
     # Retrieval rule (services/distill/domain.py `retrieve`); None: distill's configured one.
     retrieval: RetrievalRule | None = None
-    voxel_m: float | None = Field(default=None, gt=0, le=0.1)
-    tau: float | None = Field(default=None, ge=-1, le=1)  # Eq. 2 threshold; None: configured
+    voxel_m: VoxelM | None = None
+    tau: Tau | None = None  # Eq. 2 threshold; None: configured
     # Retrieval skips demos of these objects (validation of tau on demo objects).
     exclude_objects: list[ObjectName] = Field(default_factory=list, max_length=64)
     # Ablation: use only the points of the demo's k-th recorded view (single-view demo;
@@ -430,13 +490,13 @@ class FieldReply(Message):
     demo_grasp: Grasp
     demo_field: FeatureField
     test_field: FeatureField
-    similarity: float  # s = cos(demo prompt feature, test prompt feature), Eq. 2
-    tau: float
+    similarity: Cosine  # s = cos(demo prompt feature, test prompt feature), Eq. 2
+    tau: Tau
     branch: Literal["own", "fused", "demo", "raw"]  # which language vectors were used
-    retrieval_scores: dict[str, float]  # demo id -> cosine with the test prompt
+    retrieval_scores: dict[str, Cosine]  # demo id -> cosine with the test prompt
     # "validated" retrieval: demo id -> the estimated validation success it ranked by.
-    retrieval_validated: dict[str, float] = Field(default_factory=dict)
-    timings_s: dict[str, float] = Field(default_factory=dict)
+    retrieval_validated: dict[str, Fraction] = Field(default_factory=dict)
+    timings_s: dict[str, DurationS] = Field(default_factory=dict)
 
 
 class OptimizeRequest(Message):
@@ -448,7 +508,7 @@ class OptimizeRequest(Message):
     test_field: FeatureField
     num_grasps: int = Field(default=10, ge=1, le=100)
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
-    table_z_m: float | None = None  # the support plane's height, for the collision term
+    table_z_m: TableZM | None = None  # the support plane's height, for the collision term
 
 
 class SampleRequest(Message):
@@ -459,7 +519,7 @@ class SampleRequest(Message):
     normals_world: Points | None = None
     num_grasps: int = Field(default=10, ge=1, le=100)
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
-    table_z_m: float | None = None
+    table_z_m: TableZM | None = None
 
 
 class GraspRequest(Message):
@@ -471,9 +531,9 @@ class GraspRequest(Message):
     num_grasps: int = Field(default=10, ge=1, le=100)
     mode: Mode = "lensdff"
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
-    table_z_m: float | None = None
+    table_z_m: TableZM | None = None
     sampler_only: bool = False  # skip optimisation: the sampler baseline
-    tau: float | None = Field(default=None, ge=-1, le=1)  # Eq. 2 threshold; None: configured
+    tau: Tau | None = None  # Eq. 2 threshold; None: configured
     demo_id: DemoId | None = None  # skip retrieval and use this demo (of this primitive)
     retrieval: RetrievalRule | None = None  # as FieldRequest
     exclude_objects: list[ObjectName] = Field(default_factory=list, max_length=64)
@@ -490,8 +550,8 @@ class GraspReply(Message):
     grasps: list[Grasp]  # best (lowest energy) first
     view_index: int | None = None  # which observation the object was found in
     demo_id: str | None = None
-    similarity: float | None = None
-    timings_s: dict[str, float] = Field(default_factory=dict)
+    similarity: Cosine | None = None
+    timings_s: dict[str, DurationS] = Field(default_factory=dict)
     skipped_views: list[str] = Field(default_factory=list)  # why earlier views were passed
 
 
