@@ -1,7 +1,13 @@
-"""Hypothesis strategies for every message, reused by codec round trips and fuzzing."""
+"""Hypothesis strategies for every message, reused by codec round trips and fuzzing.
+
+`MESSAGES` draws valid messages (floats anywhere in their fields' ranges, the range ends
+included); `hostile_scalars` draws what a scalar field of a message must survive:
+non-finite, huge and wrong-typed values (`scalar_kind` tells which kind a value is).
+"""
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -11,6 +17,40 @@ from lensdff.shared import messages as m
 
 names = st.text(st.characters(codec="utf-8", exclude_categories=("Cs",)), min_size=1, max_size=24)
 prompts = st.text(min_size=1, max_size=60)
+
+# ---- scalars a message must refuse (or coerce) --------------------------------------
+NON_FINITE = (math.nan, math.inf, -math.inf)
+# Beyond every float field's range (the largest bound, messages.MAX_ABS_ENERGY, is 1e12).
+HUGE_FLOAT_MIN = 1e13
+non_finite_floats = st.sampled_from(NON_FINITE)
+huge_floats = st.sampled_from([1e308, -1e308, 1.7976931348623157e308, 3.4e38, -1e40]) | st.floats(
+    HUGE_FLOAT_MIN, 1e308
+).flatmap(lambda x: st.sampled_from([x, -x]))
+# Huge, and just past int32/int64 (an int field's bounds, or numpy's).
+huge_ints = st.sampled_from([2**31, -(2**31) - 1, 2**63, -(2**63) - 1, 2**64, 10**40, -(10**40)])
+# Not a number: refused by a float field, except what pydantic's lax mode coerces (a
+# numeric string such as "0.5", a bool); none of them may crash a service.
+wrong_typed_scalars = st.sampled_from(
+    ["", "nan", "inf", "-Infinity", "0.5", "1e400", "x", True, False, None, [], {}, [0.5]]
+) | st.text(max_size=12)
+hostile_scalars = st.one_of(non_finite_floats, huge_floats, huge_ints, wrong_typed_scalars)
+
+
+def scalar_kind(value: Any) -> str:
+    """'non_finite'; 'huge' (|x| >= HUGE_FLOAT_MIN, ints too: out of every float field's
+    range); 'number' (an int below that); or 'wrong_type' (not a number, or a bool)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return "wrong_type"
+    if isinstance(value, float) and not math.isfinite(value):
+        return "non_finite"
+    return "huge" if abs(value) >= HUGE_FLOAT_MIN else "number"
+
+
+table_z = st.floats(-m.MAX_ABS_TABLE_Z_M, m.MAX_ABS_TABLE_Z_M)
+energies = st.floats(-1e6, 1e6) | st.sampled_from([-m.MAX_ABS_ENERGY, m.MAX_ABS_ENERGY])
+timestamps = st.floats(0, 2e9) | st.sampled_from([0.0, m.MAX_TIMESTAMP_S])
+durations = st.floats(0, 100) | st.sampled_from([0.0, m.MAX_DURATION_S])
+cosines = st.floats(-1, 1)
 
 
 def float_array(dtype: str, shape: Any) -> st.SearchStrategy[np.ndarray]:
@@ -59,7 +99,7 @@ def observations(draw: st.DrawFn, max_side: int = 8) -> m.Observation:
         depth_m=depth,
         K=K,
         T_world_camera=draw(poses()),
-        stamp_s=draw(st.none() | st.floats(0, 1e9)),
+        stamp_s=draw(st.none() | timestamps),
     )
 
 
@@ -102,8 +142,8 @@ def grasps(draw: st.DrawFn) -> m.Grasp:
         T_world_palm=draw(poses()),
         joints_pre_rad=draw(joints),
         joints_target_rad=draw(joints),
-        energy=draw(st.none() | st.floats(-1e6, 1e6)),
-        energy_terms=draw(st.dictionaries(names, st.floats(-1e6, 1e6), max_size=3)),
+        energy=draw(st.none() | energies),
+        energy_terms=draw(st.dictionaries(names, energies, max_size=3)),
         demo_id=draw(st.none() | names),
     )
 
@@ -115,8 +155,8 @@ def scene_objects(draw: st.DrawFn) -> m.SceneObject:
         category=draw(names),
         seed=draw(st.integers(0, 2**31)),
         T_world_object=draw(poses()),
-        mass_kg=draw(st.floats(0.01, 5)),
-        friction=draw(st.floats(0.1, 2)),
+        mass_kg=draw(st.floats(0.01, 5) | st.just(100.0)),
+        friction=draw(st.floats(0.1, 2) | st.just(10.0)),
     )
 
 
@@ -124,12 +164,12 @@ scenes = st.builds(
     m.Scene,
     scene_id=names,
     seed=st.integers(0, 2**31),
-    table_height_m=st.floats(0, 1),
+    table_height_m=st.floats(0, 2),
     objects=st.lists(scene_objects(), max_size=3),
 )
 grasp_results = st.builds(
     m.GraspResult,
-    held_s=st.floats(0, 3),
+    held_s=st.floats(0, 3) | st.just(m.MAX_DURATION_S),
     held_over_s=st.dictionaries(st.sampled_from(["0", "1", "2", "3"]), st.booleans()),
     contacts_at_gravity=st.integers(0, 20),
     pregrasp_penetration=st.booleans(),
@@ -145,7 +185,7 @@ demo_summaries = st.builds(
     backend=names,
     feature_dim=st.integers(1, 1024),
     num_points=st.integers(1, 10**6),
-    created_s=st.floats(0, 2e9),
+    created_s=timestamps,
     validation_held=st.none() | st.integers(0, 10),
     validation_grasps=st.none() | st.integers(10, 100),
 )
@@ -168,9 +208,9 @@ def perceive_replies(draw: st.DrawFn) -> m.PerceiveReply:
         mask=draw(hnp.arrays(np.bool_, (h, w))),
         bbox_xyxy=draw(st.tuples(*[st.integers(0, 640)] * 4)),
         language_feature=draw(float_array("float32", (d,))),
-        score=draw(st.floats(-1, 1)),
-        candidate_scores=draw(st.lists(st.floats(-1, 1), max_size=4)),
-        timings_s=draw(st.dictionaries(names, st.floats(0, 100), max_size=3)),
+        score=draw(cosines),
+        candidate_scores=draw(st.lists(cosines, max_size=4)),
+        timings_s=draw(st.dictionaries(names, durations, max_size=3)),
     )
 
 
@@ -221,10 +261,10 @@ def field_replies(draw: st.DrawFn) -> m.FieldReply:
         demo_grasp=draw(grasps()),
         demo_field=draw(fields()),
         test_field=draw(fields()),
-        similarity=draw(st.floats(-1, 1)),
+        similarity=draw(cosines),
         tau=draw(st.floats(-1, 1)),
         branch=draw(st.sampled_from(["own", "fused", "demo", "raw"])),
-        retrieval_scores=draw(st.dictionaries(names, st.floats(-1, 1), max_size=3)),
+        retrieval_scores=draw(st.dictionaries(names, cosines, max_size=3)),
         retrieval_validated=draw(st.dictionaries(names, st.floats(0, 1), max_size=3)),
     )
 
@@ -239,7 +279,7 @@ def sample_requests(draw: st.DrawFn) -> m.SampleRequest:
         normals_world=draw(st.none() | float_array("float32", (n, 3))),
         num_grasps=draw(st.integers(1, 100)),
         seed=draw(st.integers(0, 1000)),
-        table_z_m=draw(st.none() | st.floats(-1, 1)),
+        table_z_m=draw(st.none() | table_z),
     )
 
 
@@ -251,7 +291,7 @@ MESSAGES: dict[type[m.Message], st.SearchStrategy[Any]] = {
         instance_id=names,
         version=names,
         status=st.sampled_from(["ok", "degraded"]),
-        uptime_s=st.floats(0, 1e6),
+        uptime_s=st.floats(0, 1e6) | st.just(m.MAX_TIMESTAMP_S),
         pid=st.integers(1, 2**22),
         prefix=names,
         verbs=st.lists(names, max_size=4),
@@ -313,7 +353,7 @@ MESSAGES: dict[type[m.Message], st.SearchStrategy[Any]] = {
         test_field=fields(),
         num_grasps=st.integers(1, 100),
         seed=st.integers(0, 1000),
-        table_z_m=st.none() | st.floats(-1, 1),
+        table_z_m=st.none() | table_z,
     ),
     m.SampleRequest: sample_requests(),
     m.DemoAddReply: st.builds(m.DemoAddReply, demo=demo_summaries),
@@ -329,7 +369,7 @@ MESSAGES: dict[type[m.Message], st.SearchStrategy[Any]] = {
         num_grasps=st.integers(1, 100),
         mode=st.sampled_from(m.MODES),
         seed=st.integers(0, 1000),
-        table_z_m=st.none() | st.floats(-1, 1),
+        table_z_m=st.none() | table_z,
         sampler_only=st.booleans(),
         demo_id=st.none() | names,
         retrieval=st.none() | st.sampled_from(m.RETRIEVAL_RULES),
@@ -339,8 +379,8 @@ MESSAGES: dict[type[m.Message], st.SearchStrategy[Any]] = {
         grasps=st.lists(grasps(), max_size=3),
         view_index=st.none() | st.integers(0, 31),
         demo_id=st.none() | names,
-        similarity=st.none() | st.floats(-1, 1),
-        timings_s=st.dictionaries(names, st.floats(0, 100), max_size=3),
+        similarity=st.none() | cosines,
+        timings_s=st.dictionaries(names, durations, max_size=3),
         skipped_views=st.lists(st.text(max_size=40), max_size=3),
     ),
     m.SceneRequest: st.builds(

@@ -4,9 +4,11 @@ Each case is a payload built with the wire codec from a generated message (tests
 strategies.py) and then, most of the time, damaged: truncated, bytes flipped, a wrong
 type tag, a valid frame of another message, a header leaf replaced by an adversarial
 value (wrong type, huge or negative numbers, NaN/inf, unicode, empty lists, deep nesting),
-an array table entry broken (dtype, shape, offset, length), NaN/inf array data, or an
-oversize payload. Every answer must be a valid reply or a typed `bad_request`/`not_found`,
-within the timeout; afterwards every service still runs (same pid) and answers health.
+an array table entry broken (dtype, shape, offset, length), NaN/inf array data, a numeric
+leaf replaced by a hostile scalar (`strategies.hostile_scalars`: NaN/inf, huge, wrong
+type; NaN/inf or huge in a float field must be a `bad_request`), or an oversize payload.
+Every answer must be a valid reply or a typed `bad_request`/`not_found`, within the
+timeout; afterwards every service still runs (same pid) and answers health.
 
 Generated requests of five verbs never get past validation (`demos/add`, `field`,
 `evaluate`, evaluator `observe` and `render`: random backends, scenes, objects, demo ids,
@@ -18,9 +20,13 @@ and palm poses near the object. Most of those are sent undamaged, so the code be
 validation runs: each of these verbs must get some `ok` replies, and every ok reply to an
 undamaged request must fit the request (`check_reply`).
 
-LENSDFF_FUZZ_CASES sets the total number of cases, split evenly over the verbs (default
-210: 10 per verb, 230 cases); the full run uses >= 2000. LENSDFF_FUZZ_REPORT names a JSON
-file for the outcome counts.
+LENSDFF_FUZZ_CASES sets the total number of cases, split evenly over the verbs and then
+over the seeds (default 210: 10 per verb, 4 per seed, 276 cases); `benchmarks/fuzz.py`
+runs >= 2000. LENSDFF_FUZZ_REPORT names a JSON file for the outcome counts and seeds.
+
+Seeds: each verb runs its cases once per seed, `FIXED_SEEDS` (the same cases every run)
+and one seed drawn at random for this run. A failure names its seed in the assertion
+message; LENSDFF_FUZZ_SEED=<n>[,<n>...] runs those seeds alone, to replay it.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import random
 import struct
 import time
 from collections import Counter, defaultdict
@@ -41,6 +48,7 @@ import pytest
 from conftest import make_stack
 from grasps import can_wrap
 from hypothesis import HealthCheck, given, settings
+from hypothesis import seed as hypothesis_seed
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from lensdff.app.stack import LocalStack
@@ -53,12 +61,14 @@ from lensdff.shared.verbs import VerbContract, contracts
 from strategies import (
     MESSAGES,
     grasps,
+    hostile_scalars,
     names,
     observations,
     primitives,
     prompts,
     rotations,
     sample_requests,
+    scalar_kind,
 )
 
 pytestmark = pytest.mark.slow
@@ -83,7 +93,19 @@ SMALL_LIMIT_VERBS = {
 VERBS: list[tuple[str, VerbContract]] = [
     (service, verb) for service in SERVICES for verb in contracts(service).values()
 ]
+FIXED_SEEDS = (0, 1)  # CI runs these every time, beside one random seed
+
+
+def fuzz_seeds(text: str | None = os.environ.get("LENSDFF_FUZZ_SEED")) -> tuple[int, ...]:
+    """LENSDFF_FUZZ_SEED's seeds (comma-separated ints), else FIXED_SEEDS and a random one."""
+    if text:
+        return tuple(int(part) for part in text.split(","))
+    return (*FIXED_SEEDS, random.SystemRandom().randrange(2**32))
+
+
+SEEDS = fuzz_seeds()
 CASES_PER_VERB = max(1, math.ceil(CONFIG.total_cases / len(VERBS)))
+CASES_PER_SEED = max(1, math.ceil(CASES_PER_VERB / len(SEEDS)))
 
 # Valid requests must stay cheap enough to answer within the timeout: small renders,
 # few grasps, short ping delays. Damaged ones come from the same messages.
@@ -188,6 +210,12 @@ def leaves(value: Any, path: tuple[Any, ...] = ()) -> Iterator[tuple[Any, ...]]:
             yield from leaves(item, (*path, index))
 
 
+def value_at(value: Any, path: tuple[Any, ...]) -> Any:
+    for step in path:
+        value = value[step]
+    return value
+
+
 def replaced(value: Any, path: tuple[Any, ...], new: Any) -> Any:
     if not path:
         return new
@@ -207,6 +235,7 @@ MUTATIONS = (
     "array_entry",
     "nan_data",
     "plain_json_leaf",
+    "scalar_leaf",
     "random_bytes",
     "oversize",
 )
@@ -521,10 +550,13 @@ def payloads(
     """(mutation name, payload, the request before damage) for one case of `service/verb`.
 
     With `near` (a near-valid request strategy), three cases in four start from it, and
-    half of those are sent undamaged; their mutation names start with "near:"."""
-    if near is not None and draw(st.integers(0, 3)) > 0:
+    half of those are sent undamaged; their mutation names start with "near:". The
+    simplest draw, which hypothesis tries first whatever the seed, is then the undamaged
+    simplest near-valid request: an accepted one, so every seed's run reaches the code
+    behind validation."""
+    if near is not None and draw(st.integers(0, 3)) < 3:
         message = draw(near)
-        mutation = "valid" if draw(st.booleans()) else draw(st.sampled_from(MUTATIONS))
+        mutation = draw(st.sampled_from(MUTATIONS)) if draw(st.booleans()) else "valid"
         mutation, payload = damage(draw, service, verb, mutation, message)
         return f"near:{mutation}", payload, message
     mutation = draw(st.sampled_from(MUTATIONS))
@@ -603,6 +635,26 @@ def damage(
                 body, draw(st.sampled_from(paths)), draw(st.sampled_from(ADVERSARIAL_VALUES))
             )
         return mutation, json.dumps(body).encode()
+    if mutation == "scalar_leaf":
+        # A number of the body (a float, an int) replaced by a hostile scalar; in a frame,
+        # or as plain JSON when the message has no arrays. The outcome name carries the
+        # kind, and "float" when the leaf was a float (then NaN/inf, huge: bad_request).
+        numbers = [
+            path
+            for path in leaves(header["body"])
+            if isinstance(leaf := value_at(header["body"], path), (int, float))
+            and not isinstance(leaf, bool)
+            and "$array" not in path
+        ]
+        if numbers:
+            path = draw(st.sampled_from(numbers))
+            leaf_type = "float" if isinstance(value_at(header["body"], path), float) else "int"
+            value = draw(hostile_scalars)
+            body = replaced(header["body"], path, value)
+            name = f"{mutation}:{leaf_type}:{scalar_kind(value)}"
+            if not header["arrays"] and draw(st.booleans()):
+                return name, json.dumps(body).encode()
+            return name, join_frame({**header, "body": body}, data)
     if mutation == "oversize" and verb.max_payload_bytes <= 1024 * 1024:
         limit = CONFIG.small_limit_bytes if SMALL_LIMIT_VERBS.get(service) == verb.name else None
         size = (limit or verb.max_payload_bytes) + draw(st.integers(1, 4096))
@@ -629,6 +681,7 @@ def fuzz_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LocalStack]
                 json.dumps(
                     {
                         "cases": sum(sum(c.values()) for c in OUTCOMES.values()),
+                        "seeds": list(SEEDS),
                         "verbs": len(OUTCOMES),
                         "outcomes": {k: dict(v) for k, v in sorted(OUTCOMES.items())},
                         "failures": FAILURES,
@@ -646,9 +699,14 @@ def fuzz_client(fuzz_stack: LocalStack) -> Iterator[Client]:
 
 @pytest.fixture(scope="module")
 def live(fuzz_client: Client) -> Live:
+    return gather_live(fuzz_client)
+
+
+def gather_live(fuzz_client: Client, add_demos: bool = True) -> Live:
     """What the live stack accepts: perception's backend, two scenes of the evaluator (its
     `make_scene`), the demo object perceived in two demo views, prompt features, and one
-    stored demo per DEMO_PRIMITIVES."""
+    stored demo per DEMO_PRIMITIVES (`add_demos` false: the demos the store already holds
+    of the backend, nothing written)."""
     # Here, not at the top: the hand package imports torch, which collection need not wait for.
     from lensdff.shared.hand.params import JOINT_LOWER_RAD, JOINT_UPPER_RAD
 
@@ -693,7 +751,11 @@ def live(fuzz_client: Client) -> Live:
     )
     assert isinstance(text, m.TextFeatures) and text.features.shape == (len(LIVE_PROMPTS), dim)
     demos = []
-    for primitive in DEMO_PRIMITIVES:
+    if not add_demos:
+        listed = fuzz_client.request("distill", "demos/list", timeout_s=30)
+        assert isinstance(listed, m.DemoList)
+        demos = [demo for demo in listed.demos if demo.backend == backend]
+    for primitive in DEMO_PRIMITIVES if add_demos else ():
         added = fuzz_client.request(
             "distill",
             "demos/add",
@@ -723,20 +785,30 @@ def live(fuzz_client: Client) -> Live:
 
 
 def send(
-    client: Client, service: str, verb: str, payload: bytes
+    client: Client, service: str, verb: str, payload: bytes, timeout_s: float = CONFIG.timeout_s
 ) -> tuple[str, float, m.Message | None]:
     """('ok' or the error code, seconds, the reply if ok); a reply that fails to decode is
     'internal'."""
     started = time.monotonic()
     reply = None
     try:
-        reply = client.request_bytes(service, verb, payload, timeout_s=CONFIG.timeout_s)
+        reply = client.request_bytes(service, verb, payload, timeout_s=timeout_s)
         outcome = "ok"
     except LensdffError as error:
         outcome = error.code
         if outcome not in CONFIG.accepted_errors:
             FAILURES.append(f"{service}/{verb}: {error}"[:300])
     return outcome, time.monotonic() - started, reply
+
+
+def must_refuse(mutation: str) -> bool:
+    """Whether a case's payload can only be a `bad_request`: over the size limit, or NaN,
+    inf or a huge number in a float field."""
+    mutation = mutation.removeprefix("near:")
+    return mutation == "oversize" or mutation in (
+        "scalar_leaf:float:non_finite",
+        "scalar_leaf:float:huge",
+    )
 
 
 @pytest.mark.parametrize(("service", "verb"), VERBS, ids=[f"{s}/{v.name}" for s, v in VERBS])
@@ -748,10 +820,9 @@ def test_every_verb_answers_hostile_payloads_typed(
     near = NEAR_VALID[name](live) if name in NEAR_VALID else None
 
     @settings(
-        max_examples=CASES_PER_VERB,
+        max_examples=CASES_PER_SEED,
         deadline=None,
         database=None,
-        derandomize=True,
         suppress_health_check=list(HealthCheck),
     )
     @given(case=payloads(service, verb, near))
@@ -760,19 +831,25 @@ def test_every_verb_answers_hostile_payloads_typed(
         outcome, elapsed, reply = send(fuzz_client, service, verb.name, payload)
         OUTCOMES[name][f"{mutation}->{outcome}"] += 1
         assert outcome == "ok" or outcome in CONFIG.accepted_errors, (mutation, outcome)
-        assert elapsed < CONFIG.timeout_s
-        if mutation.removeprefix("near:") == "oversize":
-            assert outcome == "bad_request"
+        assert elapsed < CONFIG.timeout_s, (mutation, elapsed)
+        if must_refuse(mutation):
+            assert outcome == "bad_request", (mutation, outcome)
         if reply is not None and mutation.removeprefix("near:") == "valid":
             check_reply(request, reply)
 
-    fuzz()
-    assert fuzz_stack.processes[service].alive() and fuzz_stack.processes[service].pid == pid
+    for seed in SEEDS:
+        replay = f"{name}, seed={seed} (replay: LENSDFF_FUZZ_SEED={seed})"
+        try:
+            hypothesis_seed(seed)(fuzz)()
+        except Exception as error:
+            raise AssertionError(f"{replay}: {type(error).__name__}: {error}") from error
+        alive = fuzz_stack.processes[service].alive()
+        assert alive and fuzz_stack.processes[service].pid == pid, f"{replay}: service died"
     if near is not None:  # the near-valid requests reach the code behind validation
         near_ok = sum(
             n for k, n in OUTCOMES[name].items() if k.startswith("near:") and k.endswith("->ok")
         )
-        assert near_ok > 0, dict(OUTCOMES[name])
+        assert near_ok > 0, f"seeds {SEEDS}: {dict(OUTCOMES[name])}"
     health = fuzz_client.request(service, "health", timeout_s=5)
     assert isinstance(health, m.Health) and health.pid == pid
 
