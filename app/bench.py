@@ -253,6 +253,7 @@ def run_target(
         outcome.demo_id = reply.demo_id
         outcome.similarity = reply.similarity
         outcome.timings_s = dict(reply.timings_s)
+        outcome.timings_s["round_trip"] = round_trip  # what the caller waited
         # On the wire: the caller's round trip beyond the planner's own time, and the
         # planner's calls to perception and distill beyond theirs.
         outcome.timings_s["transport"] = max(

@@ -16,13 +16,11 @@
   hand point, full D = 384 features, forward kinematics at every step, same hand points,
   same energy and Adam; timed over `--dense-iterations` iterations and scaled to 300.
 
-- grasp success: optimised grasps against the sampler's on the simulation benchmark's
-  test scenes (the 12 targets, 10 grasps each), over a live local stack with the
-  benchmark's demo set (recorded if missing), judged by the evaluator. `--no-sim` skips it.
+Grasp success over the live stack is not here: `benchmarks/grasp.py` (the planner's
+settings against each other) and `lensdff run` (optimised grasps against the sampler's).
 
 The last line is machine-readable: `optimize_s_median=... dense_s_median=...
-speedup_vs_dense=... held3s_optimized=... held3s_sampler=...` (without the two held3s
-fields under `--no-sim`); the line before it `optimize_raw_s_median=...
+speedup_vs_dense=...`; the line before it `optimize_raw_s_median=...
 optimize_no_collision_s_median=... optimize_obstacles_s_median=...`.
 """
 
@@ -202,12 +200,7 @@ def measurements(repeats: int, dense_iterations: int) -> dict[str, float]:
     paper_times = time_optimize(field, demo, replace(config, use_collision=False), repeats)
     raw_times = time_optimize(raw_feature_field(field), demo, config, repeats)
     obstacle_times = time_optimize(field, demo, config, repeats, neighbour_points())
-    threads = torch.get_num_threads()
-    torch.set_num_threads(config.torch_threads or threads)  # same threads as optimize
-    try:
-        dense_per_iteration = time_dense(field, demo, config, dense_iterations)
-    finally:
-        torch.set_num_threads(threads)
+    dense_per_iteration = time_dense(field, demo, config, dense_iterations)
     optimize_s = statistics.median(times)
     dense_s = dense_per_iteration * config.iterations
     batch = f"{config.n_init} x {config.iterations}"
@@ -249,37 +242,21 @@ def measurements(repeats: int, dense_iterations: int) -> dict[str, float]:
     }
 
 
-def grasp_success() -> dict[str, float]:
-    """Held > 3 s of optimised (lensdff) vs sampled grasps on the benchmark's test scenes."""
-    from lensdff.app.main_job import _stack_for, benchmark, ensure_demos
-    from lensdff.app.stack import default_run_dir
-
-    stack, started_here = _stack_for(default_run_dir())
-    try:
-        with stack.connect() as client:
-            for note in ensure_demos(client, full=False):
-                print(note)
-            result = benchmark(client, ("sampler", "lensdff"), (0,), 10)
-    finally:
-        if started_here:
-            stack.down()
-    return {
-        "held3s_optimized": result.fraction("lensdff", "3"),
-        "held3s_sampler": result.fraction("sampler", "3"),
-    }
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--dense-iterations", type=int, default=20)
-    parser.add_argument("--no-sim", action="store_true", help="timing only, no grasp trials")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch intra-op threads (a planner worker's on 2 cores)",
+    )
     args = parser.parse_args()
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"cpus={os.cpu_count()} load_1min={load:.1f} torch_threads(optimize)=1")
+    torch.set_num_threads(args.threads)
+    print(f"cpus={os.cpu_count()} load_1min={load:.1f} torch_threads={args.threads}")
     figures = measurements(args.repeats, args.dense_iterations)
-    if not args.no_sim:
-        figures.update(grasp_success())
     print(" ".join(f"{name}={value:.3f}" for name, value in figures.items()))
 
 

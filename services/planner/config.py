@@ -55,6 +55,10 @@ def _at_least(lower: float) -> AfterValidator:
 FloatOrInf = Annotated[float, Field(allow_inf_nan=True), AfterValidator(_not_nan)]
 # Primitive names, `a,b,c` in the environment (empty: none).
 PrimitiveList = Annotated[tuple[Primitive, ...], NoDecode, BeforeValidator(_split_commas)]
+# Iteration counts, `10,20,40` in the environment (empty: none).
+IterationList = Annotated[tuple[int, ...], NoDecode, BeforeValidator(_split_commas)]
+
+DEVICE_PATTERN = r"^(cpu|cuda(:[0-9]+)?)$"
 
 
 class PlannerSettings(Settings):
@@ -88,7 +92,25 @@ class PlannerSettings(Settings):
     # Features are read only where the hand can touch an object: the fingers and the
     # palm's inner face (with the thumb mount), not the back and sides of the palm plate.
     inner_side_only: bool = Field(True, description="feature points on the inner side only")
-    torch_threads: int = Field(1, ge=1, description="intra-op threads while optimising")
+    # Ours: successive halving. After each of these iterations the batch keeps the better
+    # `halving_keep` of its initial grasps (approach rule, then energy: `ranking`) and
+    # optimises only those on; never fewer than `survivors_per_grasp` per grasp asked for.
+    # Empty: every initial grasp runs all `iterations` (the paper's loop).
+    # Chosen by measurement: docs/experiments/2026-12-24-successive-halving.md.
+    halving_rungs: IterationList = Field(
+        (10, 20, 40), description="iterations after which the batch is cut (empty: never)"
+    )
+    halving_keep: float = Field(0.5, gt=0, le=1, description="share of the batch a cut keeps")
+    survivors_per_grasp: int = Field(2, ge=1, description="initial grasps left per grasp asked")
+    # Intra-op threads of the planner process, set once when the service starts; 0: the
+    # cores divided among its worker threads (at least 1 each), so that concurrent
+    # requests do not oversubscribe the cores.
+    torch_threads: int = Field(0, ge=0, description="intra-op threads (0: cores / workers)")
+    # Where the optimisation runs: cpu, cuda or cuda:N. The KD-tree neighbour searches stay
+    # on the host (every `refresh_every` iterations); everything else runs on the device.
+    device: str = Field(
+        "cpu", pattern=DEVICE_PATTERN, description="torch device: cpu, cuda, cuda:N"
+    )
     fk_table_steps: int = Field(256, ge=1, description="FK table steps of the finger points")
     # Ours: the table / scene-point penalty E_coll and the clearance ranking; the paper's
     # protocol has no table.
@@ -125,8 +147,9 @@ _DEFAULT: dict[str, Any] = {
 @dataclass(frozen=True)
 class PlannerConfig:
     """What the optimiser reads: `PlannerSettings`' fields (same defaults), where code may
-    also set `torch_threads` and `fk_table_steps` to None and `iterations` to 0, and the
-    nested feature-reader and sampler settings."""
+    also set `fk_table_steps` to None and `iterations` to 0, and the nested feature-reader
+    and sampler settings. `torch_threads` is the service's, read when it starts
+    (`optimize` leaves the process's thread count alone)."""
 
     n_init: int = _DEFAULT["n_init"]
     initial_per_grasp: int = _DEFAULT["initial_per_grasp"]
@@ -137,7 +160,11 @@ class PlannerConfig:
     translation_scale_m: float = _DEFAULT["translation_scale_m"]
     hand_points: int = _DEFAULT["hand_points"]
     inner_side_only: bool = _DEFAULT["inner_side_only"]
-    torch_threads: int | None = _DEFAULT["torch_threads"]  # None: leave torch's setting
+    halving_rungs: tuple[int, ...] = _DEFAULT["halving_rungs"]
+    halving_keep: float = _DEFAULT["halving_keep"]
+    survivors_per_grasp: int = _DEFAULT["survivors_per_grasp"]
+    torch_threads: int = _DEFAULT["torch_threads"]
+    device: str = _DEFAULT["device"]
     fk_table_steps: int | None = _DEFAULT["fk_table_steps"]  # None: FK at each step
     features: FeatureConfig = field(default_factory=FeatureConfig)  # k, refresh_every, ...
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
@@ -177,6 +204,17 @@ class PlannerConfig:
                 f" got {self.preshape_open_rad}"
             )
         object.__setattr__(self, "preshape_open_primitives", tuple(self.preshape_open_primitives))
+        rungs = tuple(int(r) for r in self.halving_rungs)
+        if any(r < 1 for r in rungs) or list(rungs) != sorted(set(rungs)):
+            raise BadRequestError(
+                f"halving_rungs must be increasing iteration counts >= 1, got {rungs}"
+            )
+        object.__setattr__(self, "halving_rungs", rungs)
+        if not 0.0 < self.halving_keep <= 1.0 or self.survivors_per_grasp < 1:
+            raise BadRequestError(
+                "halving_keep must be in (0, 1] and survivors_per_grasp at least 1, got "
+                f"{self.halving_keep}, {self.survivors_per_grasp}"
+            )
         for primitive in self.preshape_open_primitives:
             check_primitive(primitive)
 

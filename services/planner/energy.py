@@ -97,11 +97,11 @@ def nearest_scene_points(
     a point with none that near gets a stand-in 1.7 m away, out of E_coll's reach."""
     flat = hand_world.detach().transpose(1, 2).reshape(-1, 3)
     # Only neighbours that can come within the margin before the next search matter; the
-    # bounded search skips the rest (found = index < S).
+    # bounded search skips the rest (found = index < S). The tree is on the host.
     _, nearest = scene_tree.query(
-        flat.numpy(), k=1, distance_upper_bound=search_radius_m, workers=workers
+        flat.cpu().numpy(), k=1, distance_upper_bound=search_radius_m, workers=workers
     )
-    index = torch.from_numpy(np.asarray(nearest))
+    index = torch.from_numpy(np.asarray(nearest)).to(flat.device)
     found = (index < len(scene_points))[:, None]
     far = flat + 1.0
     near = scene_points[index.clamp(max=len(scene_points) - 1)]
@@ -120,7 +120,7 @@ def collision_energy(
     pre-shape -> (B,) mean squared depth, in units of `scale_m`, of its points below the
     table plane `table_z` and within `margin_m` of their nearest scene points
     `scene_nearest` (B, 3, H) world (`nearest_scene_points`); None: no table, no scene."""
-    depth = torch.zeros(len(hand_world), hand_world.shape[-1])
+    depth = torch.zeros(len(hand_world), hand_world.shape[-1], device=hand_world.device)
     if table_z is not None:
         depth = torch.relu(table_z - hand_world[:, 2])
     if scene_nearest is not None:

@@ -53,7 +53,8 @@ def plan_grasps(
     scene_points: np.ndarray | None = None,
 ) -> list[PlannedGrasp]:
     """What the planner service returns for a request of `num_grasps`: that many times
-    `config.initial_per_grasp` initial grasps optimised together (`optimize`), in the
+    `config.initial_per_grasp` initial grasps optimised together (`optimize`), cut by
+    successive halving to no fewer than `config.survivors_per_grasp` per grasp, in the
     order of `ranking.ranked`, the first `num_grasps`. scene_points: (S, 3) world points
     of other objects, for the collision penalty."""
     if num_grasps < 1:
@@ -67,6 +68,7 @@ def plan_grasps(
         replace(config, n_init=n_init),
         table_z,
         scene_points=scene_points,
+        survivors=num_grasps * config.survivors_per_grasp,
     )
     return ranked(planned, config, table_z)[:num_grasps]
 

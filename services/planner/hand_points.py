@@ -105,8 +105,32 @@ class HandPoints:
         self.open_joints = torch.as_tensor(
             primitive_mapping(primitive).open_joints, dtype=torch.float32
         )
+        self.T_palm_base = self.model.T_palm_base
+        self.device = torch.device("cpu")
         if self.steps is not None:
             self._build_table(self.steps)
+
+    def to(self, device: torch.device) -> HandPoints:
+        """The points and tables moved to `device` for the loop (built on the host). On a
+        device other than the CPU the loop reads the FK tables only: `world_fk` and the
+        FK-at-every-call path stay on the host."""
+        device = torch.device(device)
+        if device.type != "cpu" and self.steps is None:
+            raise ValueError("the planner runs on a GPU with FK tables only (fk_table_steps)")
+        for name in (
+            "palm_planes_base",
+            "table",
+            "column",
+            "point_offset",
+            "open_planes_base",
+            "preshape_table",
+            "T_palm_base",
+        ):
+            value = getattr(self, name, None)
+            if value is not None:
+                setattr(self, name, value.to(device))
+        self.device = device
+        return self
 
     def _build_table(self, steps: int) -> None:
         mapping = primitive_mapping(self.primitive)
@@ -220,5 +244,5 @@ class HandPoints:
         self, planes_base: torch.Tensor, T_world_palm: torch.Tensor
     ) -> torch.Tensor:
         """Points (B, 3, M) in the hand base frame -> (B, 3, M) world."""
-        T_world_base = self.model.base_in_world(T_world_palm)
+        T_world_base = T_world_palm @ self.T_palm_base.to(T_world_palm.device)
         return T_world_base[:, :3, :3] @ planes_base + T_world_base[:, :3, 3:]

@@ -15,11 +15,21 @@ controller presses past the contact; its pre-shape is the primitive's open shape
 the primitives in `preshape_open_primitives` the optimised joints opened
 `preshape_open_rad` (`opened_preshape`; docs/experiments/2026-12-13-preshape.md). Results come
 back ordered by final energy (`lensdff.planner.ranking`).
+
+Successive halving (ours, `halving_rungs`): after each rung's iteration the batch keeps
+its better `halving_keep` share, ordered as the results are ranked (approach rule, then
+energy), never fewer than the caller's `survivors`; the kept grasps go on with their
+Adam moments and neighbours, so a cut changes which grasps are optimised, not how.
+
+Device: the loop's tensors live on `config.device` (cpu, cuda, cuda:N); the KD-tree
+neighbour searches run on the host every `refresh_every` iterations and send their
+indices to the device.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -153,6 +163,19 @@ class FeatureNeighbours:
     planes: torch.Tensor | None = None  # `neighbour_planes` of `points`, rank-one fields
     dense: DenseNeighbours | None = None  # raw features
 
+    def select(self, keep: torch.Tensor) -> FeatureNeighbours:
+        """The neighbours of the grasps `keep` (n,) int64 indices into the batch."""
+        dense = self.dense
+        if dense is not None:
+            dense = DenseNeighbours(dense.gram[keep], dense.cross[keep], dense.demo_square)
+        return FeatureNeighbours(
+            self.index[keep],
+            self.points[keep],
+            scalars=None if self.scalars is None else self.scalars[keep],
+            planes=None if self.planes is None else self.planes[:, keep],
+            dense=dense,
+        )
+
 
 @dataclass
 class LoopState:
@@ -178,34 +201,38 @@ def prepare(
     table_z: float | None,
     scene_points: np.ndarray | None,
 ) -> tuple[Objective, LoopState]:
-    """The fixed part of E and the loop's starting state, the initial grasps."""
+    """The fixed part of E and the loop's starting state, the initial grasps, on
+    `config.device`."""
+    device = torch.device(config.device)
     hand = HandPoints(config, primitive)
-    test = FieldReader(test_field, config.features)
+    test = FieldReader(test_field, config.features, device=device)
     rank_one = demo_field.rank_one and test_field.rank_one
     demo_reader = FieldReader(demo_field, config.features)
     rank_one_energy = demo_features = None
     with torch.no_grad():
-        # The demo's own joints, not a command's: exact FK.
+        # The demo's own joints, not a command's: exact FK (on the host, once).
         demo_points = hand.world_fk(
             torch.as_tensor(demo.joints[None], dtype=torch.float32),
             torch.as_tensor(demo.T_world_palm[None], dtype=torch.float32),
         )
         if rank_one:
             rank_one_energy = RankOneEnergy(
-                demo_reader.scalars(demo_points)[0],  # a (M,)
-                torch.as_tensor(demo_field.direction),
-                torch.as_tensor(test_field.direction),
+                demo_reader.scalars(demo_points)[0].to(device),  # a (M,)
+                torch.as_tensor(demo_field.direction, device=device),
+                torch.as_tensor(test_field.direction, device=device),
             )
         else:
-            demo_features = demo_reader.features(demo_points)[0]  # (M, D)
+            demo_features = demo_reader.features(demo_points)[0].to(device)  # (M, D)
+    hand.to(device)
 
-    T0 = torch.as_tensor(initial.T_world_palm, dtype=torch.float32)
+    T0 = torch.as_tensor(initial.T_world_palm, dtype=torch.float32, device=device)
     initial_x = T0[:, :3, 0].clone()
     scale = config.translation_scale_m
+    command = torch.as_tensor(initial.command, dtype=torch.float32, device=device)
     state = LoopState(
         translation=(T0[:, :3, 3] / scale).clone().requires_grad_(True),
         rotation_6d=rotation_6d_from_matrix(T0[:, :3, :3]).clone().requires_grad_(True),
-        command=torch.as_tensor(initial.command, dtype=torch.float32).clone().requires_grad_(True),
+        command=command.clone().requires_grad_(True),
     )
     whole_hand = feature_of_whole = None
     if config.use_collision:
@@ -214,11 +241,12 @@ def prepare(
         # The feature points are a subset of the whole hand's, posed the same way: pose
         # the whole hand once per step and pick them out.
         position = {int(i): k for k, i in enumerate(whole_hand.point_ids)}
-        feature_of_whole = torch.tensor([position[int(i)] for i in hand.point_ids])
+        feature_of_whole = torch.tensor([position[int(i)] for i in hand.point_ids], device=device)
         whole_hand.set_preshape(config.preshape_open_rad_of(primitive))
+        whole_hand.to(device)
     scene_t = scene_tree = None
     if scene_points is not None and len(scene_points) > 0:
-        scene_t = torch.as_tensor(np.asarray(scene_points, dtype=np.float32))
+        scene_t = torch.as_tensor(np.asarray(scene_points, dtype=np.float32), device=device)
         scene_tree = cKDTree(np.asarray(scene_points, dtype=np.float64))
     objective = Objective(
         config=config,
@@ -243,7 +271,7 @@ def palm_pose(state: LoopState, translation_scale_m: float) -> torch.Tensor:
     rotation = matrix_from_rotation_6d(state.rotation_6d)
     translation = state.translation * translation_scale_m
     top = torch.cat([rotation, translation[..., None]], dim=-1)
-    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0]).expand(len(top), 1, 4)
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], device=top.device).expand(len(top), 1, 4)
     return torch.cat([top, bottom], 1)
 
 
@@ -350,9 +378,12 @@ def optimize(
     table_z: float | None = None,
     scene_points: np.ndarray | None = None,
     initial: SampledGrasps | None = None,
+    survivors: int | None = None,
 ) -> list[PlannedGrasp]:
     """Optimise `config.n_init` normal-based initial grasps on the test field toward the
-    demo grasp's features; returns them ranked by final energy, lowest first.
+    demo grasp's features; returns the grasps that ran to the end ranked by final
+    energy, lowest first: all of them, or with `survivors` set, what successive halving
+    (`config.halving_rungs`) left, never fewer than `survivors`.
 
     demo_field, test_field: `FeatureField`s of the same feature dimension (rank-one form for
     the scalar path); table_z: world z of the table top (world z up) for the sampler's check
@@ -366,25 +397,78 @@ def optimize(
         initial = initial_grasps(test_field, primitive, config, table_z)
     elif initial.primitive != primitive:
         raise BadRequestError(f"initial grasps are {initial.primitive!r}, not {primitive!r}")
-    threads = torch.get_num_threads()
-    if config.torch_threads is not None:
-        torch.set_num_threads(config.torch_threads)
-    try:
-        objective, state = prepare(
-            demo_field, demo_grasp, test_field, primitive, initial, config, table_z, scene_points
-        )
-        return _run(objective, state, demo_grasp.demo_id)
-    finally:
-        torch.set_num_threads(threads)
+    if survivors is not None and survivors < 1:
+        raise BadRequestError(f"survivors must be at least 1, got {survivors}")
+    objective, state = prepare(
+        demo_field, demo_grasp, test_field, primitive, initial, config, table_z, scene_points
+    )
+    return _run(objective, state, demo_grasp.demo_id, survivors)
 
 
-def _run(objective: Objective, state: LoopState, demo_id: str | None) -> list[PlannedGrasp]:
-    config = objective.config
+def _adam(parameters: list[torch.Tensor], lr: float) -> torch.optim.Adam:
     # fused: one kernel for all parameters' updates (the same Adam, faster).
     # Chosen by measurement: docs/experiments/2026-12-18-planner-loop-speed.md.
-    optimiser = torch.optim.Adam(state.parameters(), lr=config.lr, fused=True)
+    return torch.optim.Adam(parameters, lr=lr, fused=True)
+
+
+def cut_survivors(objective: Objective, state: LoopState, survivors: int) -> torch.Tensor | None:
+    """(n,) int64 batch indices of the grasps a halving cut keeps, in batch order: the
+    first `max(survivors, ceil(halving_keep * B))` in the results' order (approach rule,
+    then energy, at the current parameters); None when that is the whole batch."""
+    config = objective.config
+    size = len(state.command)
+    keep = max(survivors, math.ceil(config.halving_keep * size))
+    if keep >= size:
+        return None
+    with torch.no_grad():
+        energy = energy_terms(objective, state, refresh=False)["energy"].double()
+        rise = matrix_from_rotation_6d(state.rotation_6d)[:, 2, 0]
+        # Rising grasps rank last (`ranking.approach_ranked`): push them past every other.
+        key = energy + torch.where(rise > config.max_approach_rise, 1e12, 0.0).double()
+        order = torch.argsort(key, stable=True)
+    return torch.sort(order[:keep]).values
+
+
+def select(
+    objective: Objective, state: LoopState, optimiser: torch.optim.Adam, keep: torch.Tensor
+) -> tuple[Objective, LoopState, torch.optim.Adam]:
+    """The loop narrowed to the grasps `keep` (n,) int64: their parameters, what the last
+    neighbour searches found for them and their Adam moments and step count carried
+    over, so that each goes on exactly as it would have in the whole batch."""
+    old = state.parameters()
+    translation, rotation_6d, command = (p.detach()[keep].clone().requires_grad_(True) for p in old)
+    state = LoopState(
+        translation,
+        rotation_6d,
+        command,
+        neighbours=None if state.neighbours is None else state.neighbours.select(keep),
+        scene_nearest=None if state.scene_nearest is None else state.scene_nearest[keep],
+    )
+    narrowed = _adam(state.parameters(), objective.config.lr)
+    for before, after in zip(old, state.parameters(), strict=True):
+        moments = optimiser.state.get(before)
+        if moments:
+            narrowed.state[after] = {
+                "step": moments["step"].clone(),
+                "exp_avg": moments["exp_avg"][keep].clone(),
+                "exp_avg_sq": moments["exp_avg_sq"][keep].clone(),
+            }
+    return replace(objective, initial_x=objective.initial_x[keep]), state, narrowed
+
+
+def _run(
+    objective: Objective, state: LoopState, demo_id: str | None, survivors: int | None
+) -> list[PlannedGrasp]:
+    config = objective.config
+    optimiser = _adam(state.parameters(), config.lr)
     refresh_every = config.features.refresh_every
+    rungs = set(config.halving_rungs) if survivors is not None else set()
     for iteration in range(config.iterations):
+        if iteration in rungs:
+            assert survivors is not None
+            keep = cut_survivors(objective, state, survivors)
+            if keep is not None:
+                objective, state, optimiser = select(objective, state, optimiser, keep)
         energy = energy_terms(objective, state, refresh=iteration % refresh_every == 0)["energy"]
         optimiser.zero_grad(set_to_none=True)
         energy.sum().backward()
@@ -397,7 +481,7 @@ def _run(objective: Objective, state: LoopState, demo_id: str | None) -> list[Pl
         T_world_palm = palm_pose(state, config.translation_scale_m)
     logger.debug("optimised %d grasps: energies %s", len(joints), final["energy"].tolist())
     return energy_ranked(
-        _planned(objective, state, joints.numpy(), T_world_palm.numpy(), final, demo_id)
+        _planned(objective, state, joints.cpu().numpy(), T_world_palm.cpu().numpy(), final, demo_id)
     )
 
 
@@ -414,8 +498,8 @@ def _planned(
     joints = joints.astype(np.float64)  # (n, 15)
     pre = opened_preshape(primitive, joints, config.preshape_open_rad_of(primitive))
     target = pushed_target(primitive, joints, config.contact_push_rad)
-    command = state.command.detach().numpy().astype(np.float64)
-    values = {name: tensor.numpy().astype(np.float64) for name, tensor in energies.items()}
+    command = state.command.detach().cpu().numpy().astype(np.float64)
+    values = {name: tensor.cpu().numpy().astype(np.float64) for name, tensor in energies.items()}
     return [
         PlannedGrasp(
             primitive=primitive,

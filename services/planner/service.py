@@ -10,17 +10,20 @@ Verbs (contracts in `lensdff.shared.verbs`):
   budget.
 
 Settings: `LENSDFF_PLANNER_<FIELD>` (`lensdff.planner.config`), read when the service is
-built, before it opens its Zenoh session.
+built, before it opens its Zenoh session. The process's torch intra-op threads are set
+then, once (`intra_op_threads`): no request changes them under another.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from collections.abc import Sequence
 from dataclasses import replace
 
 import numpy as np
+import torch
 from lensdff.planner.config import PlannerConfig, planner_config
 from lensdff.planner.grasp import (
     cloud_field,
@@ -49,6 +52,7 @@ from lensdff.shared.messages import (
     SampleRequest,
 )
 from lensdff.shared.runtime import Service, run_service
+from lensdff.shared.settings import SettingsError
 
 # How long `grasp` waits for each call to perception and distill.
 CALL_TIMEOUT_S = 30.0
@@ -73,6 +77,34 @@ def grasps_of(ranked: list[PlannedGrasp], demo_id: str | None) -> list[Grasp]:
     return grasps
 
 
+def intra_op_threads(setting: int, workers: int, cores: int | None = None) -> int:
+    """The planner's torch intra-op threads: `setting` if not 0, else the process's cores
+    shared among its `workers` worker threads, at least 1 each, so that the requests the
+    workers run at once do not oversubscribe the cores."""
+    if setting > 0:
+        return setting
+    if cores is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, (cores or 1) // max(1, workers))
+
+
+def check_device(device: str) -> None:
+    """SettingsError unless torch can run on `device` (cpu, cuda, cuda:N)."""
+    if device == "cpu":
+        return
+    if not torch.cuda.is_available():
+        raise SettingsError(
+            f"LENSDFF_PLANNER_DEVICE={device} but this torch build sees no CUDA device"
+            f" (torch {torch.__version__}); use cpu, or a CUDA build of torch on a GPU host"
+        )
+    index = torch.device(device).index
+    if index is not None and index >= torch.cuda.device_count():
+        raise SettingsError(
+            f"LENSDFF_PLANNER_DEVICE={device} but only {torch.cuda.device_count()} CUDA"
+            " device(s) are visible"
+        )
+
+
 class PlannerService(Service):
     name = "planner"
 
@@ -81,6 +113,8 @@ class PlannerService(Service):
         # SettingsError (a ValueError) on a bad LENSDFF_PLANNER_* value: `run_service`
         # stops the process with its message before any session is opened.
         self.config = config or planner_config()
+        check_device(self.config.device)
+        torch.set_num_threads(intra_op_threads(self.config.torch_threads, settings.workers))
         self.serve("sample", self.sample)
         self.serve("optimize", self.optimize)
         self.serve("grasp", self.grasp)
@@ -89,6 +123,13 @@ class PlannerService(Service):
         c = self.config
         return {
             "optimiser": f"adam lr={c.lr:g} x{c.iterations}",
+            "halving": (
+                f"keep {c.halving_keep:g} after {','.join(map(str, c.halving_rungs))}"
+                if c.halving_rungs
+                else "off"
+            ),
+            "device": c.device,
+            "torch_threads": str(torch.get_num_threads()),
             "initial_grasps": f"{c.initial_per_grasp} per returned grasp",
             "approach_rise_ranked_last": f"> {c.max_approach_rise:g}",
             "collision_penalty": "on" if c.use_collision else "off",

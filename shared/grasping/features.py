@@ -157,7 +157,8 @@ class FieldReader:
     """One field as torch tensors plus its KD-tree; reads features at query points.
 
     Query points are (B, M, 3) tensors in world (B grasps, M hand points each); neighbour
-    indices (B, M, k) int64 into the field's points.
+    indices (B, M, k) int64 into the field's points. The tensors live on `device`; the
+    KD-tree on the host (queries are copied there and their indices back).
     """
 
     def __init__(
@@ -165,13 +166,19 @@ class FieldReader:
         field: FeatureField,
         config: FeatureConfig = FeatureConfig(),
         dtype: torch.dtype = torch.float32,
+        device: torch.device | str = "cpu",
     ):
         self.field = field
         self.config = config
         self.k = min(config.k, field.num_points)
         self.tree = cKDTree(field.points.astype(np.float64))
-        self.points = torch.as_tensor(field.points, dtype=dtype)
-        self.scalar_values = torch.as_tensor(field.scalars, dtype=dtype) if field.rank_one else None
+        self.device = torch.device(device)
+        self.points = torch.as_tensor(field.points, dtype=dtype, device=self.device)
+        self.scalar_values = (
+            torch.as_tensor(field.scalars, dtype=dtype, device=self.device)
+            if field.rank_one
+            else None
+        )
         self._features: torch.Tensor | None = None
         self.dtype = dtype
 
@@ -179,7 +186,9 @@ class FieldReader:
     def feature_values(self) -> torch.Tensor:
         """(N, D) the field's features (built on first use from the rank-one form)."""
         if self._features is None:
-            self._features = torch.as_tensor(self.field.dense_features(), dtype=self.dtype)
+            self._features = torch.as_tensor(
+                self.field.dense_features(), dtype=self.dtype, device=self.device
+            )
         return self._features
 
     def neighbours(self, query_world: torch.Tensor) -> torch.Tensor:
@@ -189,7 +198,7 @@ class FieldReader:
             flat, k=self.k, eps=self.config.search_eps, workers=self.config.search_workers
         )
         index = np.asarray(index, dtype=np.int64).reshape(*query_world.shape[:-1], self.k)
-        return torch.from_numpy(index)
+        return torch.from_numpy(index).to(self.device)
 
     def gather_points(self, index: torch.Tensor) -> torch.Tensor:
         """(B, M, k) indices -> (B, M, k, 3) neighbour positions."""

@@ -376,7 +376,10 @@ def test_target_joints_are_pushed_past_contact() -> None:
 
 def test_the_service_returns_the_lowest_energy_grasps_of_more_initial_ones(can) -> None:
     field, demo = can
-    config = dataclasses.replace(FAST, initial_per_grasp=3, max_approach_rise=np.inf)
+    # Every initial grasp optimised to the end (successive halving: test_halving.py).
+    config = dataclasses.replace(
+        FAST, initial_per_grasp=3, max_approach_rise=np.inf, halving_rungs=()
+    )
     every = optimize(field, demo, field, "cylindrical", dataclasses.replace(config, n_init=9))
     best = plan_grasps(field, demo, field, "cylindrical", 3, config)
     assert len(every) == 9 and len(best) == 3
