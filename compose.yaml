@@ -5,7 +5,11 @@
 #
 #   docker compose up -d                                    # CPU stack
 #   docker compose --profile gpu up -d --scale perception=0 # perception on the GPU instead
-#   docker compose -f compose.yaml -f compose.tls.yaml up -d  # TLS + user/password
+#   docker compose -f compose.yaml -f compose.tls.yaml up -d  # mutual TLS + access control
+#
+# Secure by default: both ports are published on the host's loopback only, and the
+# services refuse writes over HTTP (LENSDFF_HTTP_ACCESS, default read). Other hosts reach
+# the stack through the TLS profile (docs/deployment.md, "What each profile protects").
 #
 # TORCH_INDEX_URL (a CPU wheel index of PyTorch, or a mirror of one) must be set, in the
 # shell or in a .env file next to this one: pip's default index serves a CUDA build of torch
@@ -36,8 +40,9 @@ services:
     volumes:
       - ./docker/zenoh/router.json5:/etc/zenoh/router.json5:ro
     ports:
-      - "7447:7447"  # Zenoh clients from outside the stack
-      - "8000:8000"  # HTTP through the REST plugin
+      # This host only: plain TCP and HTTP have no authentication.
+      - "127.0.0.1:7447:7447"  # Zenoh clients from outside the stack
+      - "127.0.0.1:8000:8000"  # HTTP through the REST plugin (reads only, see above)
     restart: unless-stopped
     healthcheck:
       # The router answers its own admin space over REST once it is up (busybox wget).

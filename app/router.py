@@ -13,6 +13,12 @@ session. A transport is SHM only when both ends enable it, so with the router's 
 link of the stack uses SHM, whatever the clients' and services' configs say; payloads
 go over the (loopback) TCP link instead. The setting is applied after `--zenoh-config`;
 `LENSDFF_ROUTER_SHARED_MEMORY=on` (or the flag) turns it back on.
+
+Like every session of the stack, the router caps one message at the largest per-verb
+payload limit plus headroom (`max_message_size` in `lensdff.shared.config`, inherited from
+`ZenohSettings`), where Zenoh's default is 1 GiB. With `--zenoh-config
+docker/zenoh/router-tls.json5` (certificate paths made local) it is the TLS profile's
+router, access control included (docs/deployment.md).
 """
 
 from __future__ import annotations

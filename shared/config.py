@@ -25,6 +25,31 @@ from pydantic_settings import NoDecode
 DEFAULT_ROUTER_PORT = 7447
 DEFAULT_ROUTER_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}"
 
+# Zenoh's cap on one message (`transport/link/rx/max_message_size`, default 1 GiB): a
+# received message is reassembled up to this size, and dropped past it, before any
+# service sees it. Every session of the stack sets it to the largest per-verb payload
+# limit (shared/verbs.py) plus room for the rest of the message (key, encoding, the
+# attachment of at most 1 KiB): a 64 MiB payload with a 1 KiB attachment plus 60 KiB more
+# still passed under the 64 KiB here (docs/experiments/2026-12-24-http-writes.md). The
+# router configs in docker/zenoh/ carry the same number (tests/deploy/test_static.py).
+MESSAGE_HEADROOM_BYTES = 64 * 1024
+ZENOH_DEFAULT_MAX_MESSAGE_SIZE = 1 << 30
+MAX_MESSAGE_SIZE_KEY = "transport/link/rx/max_message_size"
+
+
+def largest_payload_limit(max_payload: Mapping[str, int] | None = None) -> int:
+    """The largest payload limit of any verb: the contracts' defaults, or an operator's
+    LENSDFF_MAX_PAYLOAD entries where they are larger."""
+    from lensdff.shared.verbs import SERVICE_VERBS, contracts  # verbs imports messages
+
+    limits = [c.max_payload_bytes for s in SERVICE_VERBS for c in contracts(s).values()]
+    return max([*limits, *(max_payload or {}).values()])
+
+
+def max_message_size(max_payload: Mapping[str, int] | None = None) -> int:
+    """Zenoh's `max_message_size` for the stack's sessions (see MESSAGE_HEADROOM_BYTES)."""
+    return largest_payload_limit(max_payload) + MESSAGE_HEADROOM_BYTES
+
 
 def lensdff_home(env: Mapping[str, str] | None = None) -> Path:
     """Where the command line and the services keep their state: `$LENSDFF_HOME`, else
@@ -96,6 +121,9 @@ class ZenohSettings:
     multicast: bool = False
     config_file: str | None = None
     connect_timeout_s: float = 10.0  # 0: retry forever
+    # Zenoh's message cap; None: `max_message_size()`. A config file that names another
+    # value than zenoh's default keeps it.
+    max_message_size: int | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in ("client", "peer", "router"):
@@ -113,6 +141,9 @@ class ZenohSettings:
         # Explicit endpoints by default: multicast scouting does not cross a Docker bridge
         # and would let unrelated stacks on one LAN find each other.
         config.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
+        if json.loads(config.get_json(MAX_MESSAGE_SIZE_KEY)) == ZENOH_DEFAULT_MAX_MESSAGE_SIZE:
+            size = self.max_message_size or max_message_size()
+            config.insert_json5(MAX_MESSAGE_SIZE_KEY, json.dumps(size))
         return config
 
 
@@ -184,6 +215,9 @@ def runtime_settings(
         connect_timeout_s=(
             connect_timeout_s if read.connect_timeout_s is None else read.connect_timeout_s
         ),
+        # An operator's larger payload limit raises the cap with it (the router's config
+        # must be raised to match: docs/deployment.md).
+        max_message_size=max_message_size(read.max_payload),
     )
     return RuntimeSettings(
         prefix=read.prefix,

@@ -35,6 +35,7 @@ from typing import Any, ClassVar
 
 import zenoh
 from lensdff.shared import __version__
+from lensdff.shared.access import check_http_access
 from lensdff.shared.client import Client, RequestMeta, deadline_scope
 from lensdff.shared.codec import ENCODING_JSON, decode, encode_for_send
 from lensdff.shared.config import RuntimeSettings, add_runtime_arguments, runtime_settings
@@ -319,6 +320,8 @@ class Service:
                 request = decode(
                     payload.to_bytes() if payload is not None else b"", verb_contract.request
                 )
+                # A write over HTTP (no client attachment) is refused: lensdff.shared.access.
+                check_http_access(self.name, verb, request, anonymous=query.attachment is None)
                 reply = handler(request)
                 if not isinstance(reply, verb_contract.reply):
                     raise InternalError(

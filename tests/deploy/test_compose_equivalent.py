@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shlex
 import signal
 import subprocess
@@ -30,7 +29,7 @@ from urllib.parse import urlsplit
 import numpy as np
 import pytest
 import zenoh
-from grasp_check import record_then_grasp
+from grasp_check import GraspOutcome, record_then_grasp
 from lensdff.app.stack import free_port, tail
 from lensdff.distill.config import DistillSettings
 from lensdff.shared import messages as m
@@ -49,6 +48,7 @@ from test_static import (
     load_compose,
     service_environment,
 )
+from tls_profile import make_certs, settings_as
 
 pytestmark = pytest.mark.slow
 
@@ -173,7 +173,7 @@ class ComposeProcesses:
                     popen.wait(timeout=5)
 
 
-def requests_through_the_stack(client: Client) -> None:
+def requests_through_the_stack(client: Client) -> GraspOutcome:
     """What a user does first with a fresh stack: health and ping of every service, an
     evaluator `scene`, then a demo recorded in simulation and a `grasp` of a novel object."""
     for service in SERVICES:
@@ -199,6 +199,43 @@ def requests_through_the_stack(client: Client) -> None:
         f"demo + grasp through the stack: {time.monotonic() - started:.1f} s; grasp timings "
         + ", ".join(f"{k} {v:.2f} s" for k, v in sorted(outcome.reply.timings_s.items()))
     )
+    return outcome
+
+
+def http_query(session: zenoh.Session, selector: str, body: dict[str, Any]) -> zenoh.Reply:
+    """What the REST plugin sends for `curl -X POST -H 'Content-Type: application/json'
+    -d BODY http://<router>:8000/SELECTOR`: a get with the body and its encoding, and no
+    attachment (plugins/zenoh-plugin-rest/src/lib.rs, `query`). Its one reply."""
+    replies = list(
+        session.get(selector, payload=json.dumps(body).encode(), encoding=ENCODING_JSON, timeout=30)
+    )
+    assert len(replies) == 1, selector
+    return replies[0]
+
+
+def check_http_is_read_only(client: Client, demo_id: str) -> None:
+    """Over HTTP a demo can be read and not deleted; the lensdff client deletes it."""
+    keys, session = client.keys, client.session
+    for verb, body in (
+        ("demos/delete", {"demo_id": demo_id}),
+        ("demos/validation", {"demo_id": demo_id, "held": 1, "grasps": 1}),
+    ):
+        refused = http_query(session, keys.verb("distill", verb), body)
+        assert refused.err is not None, verb
+        error = m.ErrorReply.model_validate(json.loads(refused.err.payload.to_bytes()))
+        assert error.code == "bad_request", (verb, error)
+        assert error.details["setting"] == "LENSDFF_HTTP_ACCESS", (verb, error)
+    # Reads still work over HTTP, and the demo is still there.
+    health = http_query(session, keys.verb("distill", "health"), {})
+    assert health.ok is not None
+    listed = http_query(session, keys.verb("distill", "demos/list"), {})
+    assert listed.ok is not None
+    assert [d["demo_id"] for d in json.loads(listed.ok.payload.to_bytes())["demos"]] == [demo_id]
+    # A client of the stack (the attachment) may write.
+    deleted = client.request("distill", "demos/delete", m.DemoDeleteRequest(demo_id=demo_id))
+    assert isinstance(deleted, m.DemoDeleteReply) and deleted.demo_id == demo_id
+    remaining = client.request("distill", "demos/list", m.DemoListRequest())
+    assert isinstance(remaining, m.DemoList) and remaining.demos == []
 
 
 # ---- the HTTP requests of the README, as the REST plugin would send them -------------------
@@ -305,21 +342,16 @@ def test_the_compose_stack_runs_its_health_checks_and_answers(processes: Compose
     print("health checks passed after", {n: f"{s:.1f} s" for n, s in took.items()})
 
     with Client.connect(processes.client_settings(prefix)) as client:
-        requests_through_the_stack(client)
+        outcome = requests_through_the_stack(client)
         examples = http_examples(README.read_text())
         assert len(examples) >= 4
         for example in examples:
             check_http_example(client.session, example, prefix)
+        check_http_is_read_only(client, outcome.demo.demo_id)
 
 
-def test_the_tls_override_admits_only_clients_with_the_ca_and_a_password(tmp_path: Path) -> None:
-    certs = tmp_path / "certs"
-    subprocess.run(
-        ["bash", str(REPO / "docker" / "zenoh" / "make-dev-certs.sh"), str(certs)],
-        env={"PATH": "/usr/bin:/bin", "CERTS_DIR": str(certs)},
-        check=True,
-        capture_output=True,
-    )
+def test_the_tls_override_admits_only_the_identities_of_the_ca(tmp_path: Path) -> None:
+    certs = make_certs(tmp_path / "certs")
     data = tmp_path / "data"
     data.mkdir()
     processes = ComposeProcesses(
@@ -327,29 +359,31 @@ def test_the_tls_override_admits_only_clients_with_the_ca_and_a_password(tmp_pat
     )
     prefix = f"test-{uuid.uuid4().hex[:8]}"
     compose = load_compose(COMPOSE, COMPOSE_TLS, shell_env={"LENSDFF_PREFIX": prefix})
+    router = compose["services"][ROUTER_SERVICE]
+    # The router's identity folder, mounted at /certs/router; the rules under this prefix.
+    source = next(v.split(":")[0] for v in router["volumes"] if v.split(":")[1] == "/certs/router")
+    router_config = (
+        _router_config(compose)
+        .replace('"/certs/router/', f'"{certs / Path(source).name}/')
+        .replace(f'"{DEFAULT_PREFIX}/', f'"{prefix}/')
+    )
     try:
-        router_config = _router_config(compose).replace('"/certs/', f'"{certs}/')
-        processes.start_router(compose["services"][ROUTER_SERVICE], router_config)
+        processes.start_router(router, router_config)
         evaluator = compose["services"]["evaluator"]
         env = processes.start_service("evaluator", evaluator)
         assert env["LENSDFF_ZENOH_CONNECT"] == f"tls/localhost:{processes.port}"
-        assert env["LENSDFF_ZENOH_CONFIG"] == str(certs / "client.json5")
+        assert env["LENSDFF_ZENOH_CONFIG"] == str(certs / "evaluator" / "client.json5")
         processes.run_healthcheck("evaluator", evaluator, env)
 
-        with Client.connect(
-            processes.client_settings(prefix, env["LENSDFF_ZENOH_CONFIG"])
-        ) as client:
+        client_config = str(certs / "client" / "client.json5")
+        with Client.connect(processes.client_settings(prefix, client_config)) as client:
             reply = client.request("evaluator", "scene", m.SceneRequest(seed=3, n_objects=1))
             assert isinstance(reply, m.SceneReply) and len(reply.scene.objects) == 1
 
-        # Without the password (the CA alone), and over plain tcp, the router refuses.
-        no_password = certs / "no-password.json5"
-        no_password.write_text(
-            re.sub(r"auth: \{.*?\},\n", "", (certs / "client.json5").read_text(), flags=re.S)
-        )
-        assert "password" not in no_password.read_text()
-        refused = processes.client_settings(prefix, str(no_password))
-        plain = processes.client_settings(prefix)
+        # Without a certificate (the CA alone), and over plain tcp, the router refuses.
+        endpoint = f"tls/localhost:{processes.port}"
+        refused = settings_as(certs, None, endpoint, prefix)
+        plain = processes.client_settings(prefix, client_config)
         plain.zenoh.connect = [f"tcp/localhost:{processes.port}"]
         for settings in (refused, plain):
             settings.zenoh.connect_timeout_s = 2

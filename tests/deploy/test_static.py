@@ -30,10 +30,20 @@ from lensdff.distill.config import DistillSettings
 from lensdff.evaluator.config import EvaluatorSettings
 from lensdff.perception.config import PerceptionConfig
 from lensdff.planner.config import PlannerSettings
-from lensdff.shared.config import ENV, RuntimeEnv, lensdff_home
-from lensdff.shared.keys import SERVICES
+from lensdff.shared.access import HTTP_READS
+from lensdff.shared.config import (
+    ENV,
+    MAX_MESSAGE_SIZE_KEY,
+    MESSAGE_HEADROOM_BYTES,
+    RuntimeEnv,
+    largest_payload_limit,
+    lensdff_home,
+    max_message_size,
+)
+from lensdff.shared.keys import DEFAULT_PREFIX, SERVICES, KeySpace
 from lensdff.shared.settings import Settings
 from lensdff.shared.sim.config import CACHE_ENV, CATALOGUES_ENV
+from lensdff.shared.verbs import contracts
 
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE = REPO / "compose.yaml"
@@ -364,13 +374,20 @@ def test_the_default_stack_is_the_router_and_the_four_services(compose: dict[str
 def test_the_router_is_zenohd_with_rest_on_8000_and_a_health_check(compose: dict[str, Any]) -> None:
     router = compose["services"][ROUTER_SERVICE]
     assert router["image"].startswith("eclipse/zenoh:")
-    assert "8000:8000" in router["ports"] and "7447:7447" in router["ports"]
+    assert router["ports"] == ["127.0.0.1:7447:7447", "127.0.0.1:8000:8000"]
     command = router["command"]
     assert command[command.index("--rest-http-port") + 1] == "8000"
     config_path = command[command.index("-c") + 1]
     mounted = {_mount_target(v): v.split(":")[0] for v in router["volumes"]}
     assert (REPO / mounted[config_path]).resolve() == ROUTER_CONFIGS[0]
     assert router["healthcheck"]["test"][0] == "CMD" and router["restart"] == "unless-stopped"
+
+
+def test_the_default_stack_publishes_on_the_hosts_loopback_only(compose: dict[str, Any]) -> None:
+    # Plain TCP and HTTP have no authentication: nothing of the default stack is reachable
+    # from another host (the TLS profile is for that, docs/deployment.md).
+    published = [(n, p) for n, s in compose["services"].items() for p in s.get("ports", [])]
+    assert published and all(str(port).startswith("127.0.0.1:") for _, port in published)
 
 
 def test_every_service_is_a_healthy_restarting_client_of_the_router(
@@ -627,7 +644,18 @@ def test_router_configs_parse_with_zenoh_itself(path: Path) -> None:
     assert json.loads(config.get_json("transport/shared_memory/enabled")) is False
 
 
-def test_the_tls_override_makes_every_client_use_tls_and_a_password(
+def test_router_configs_cap_a_message_at_the_largest_verb_limit() -> None:
+    # One number: shared/config.py's, from the verbs' limits; zenoh's default is 1 GiB.
+    assert max_message_size() == largest_payload_limit() + MESSAGE_HEADROOM_BYTES
+    assert largest_payload_limit() == max(
+        c.max_payload_bytes for s in SERVICES for c in contracts(s).values()
+    )
+    for path in ROUTER_CONFIGS:
+        config = zenoh.Config.from_file(str(path))
+        assert json.loads(config.get_json(MAX_MESSAGE_SIZE_KEY)) == max_message_size(), path
+
+
+def test_the_tls_override_gives_every_service_its_own_identity(
     compose_tls: dict[str, Any],
 ) -> None:
     router = compose_tls["services"][ROUTER_SERVICE]
@@ -635,20 +663,81 @@ def test_the_tls_override_makes_every_client_use_tls_and_a_password(
     config_path = router["command"][router["command"].index("-c") + 1]
     mounts = {_mount_target(v): v.split(":")[0] for v in router["volumes"]}
     assert (REPO / mounts[config_path]).resolve() == ROUTER_CONFIGS[1]
+    assert mounts["/certs/router"] == "./docker/zenoh/certs/router-zenoh"
     assert router["command"][router["command"].index("--rest-http-port") + 1].startswith(
         "127.0.0.1:"
     )
-    tls = json.loads(zenoh.Config.from_file(str(ROUTER_CONFIGS[1])).get_json("transport"))
-    assert tls["auth"]["usrpwd"]["dictionary_file"].startswith("/certs/")
-    listen = json.loads(zenoh.Config.from_file(str(ROUTER_CONFIGS[1])).get_json("listen/endpoints"))
-    assert all(endpoint.startswith("tls/") for endpoint in listen)
+    config = zenoh.Config.from_file(str(ROUTER_CONFIGS[1]))
+    tls = json.loads(config.get_json("transport/link/tls"))
+    assert tls["enable_mtls"] is True and tls["root_ca_certificate"] == "/certs/router/ca.pem"
+    listen = json.loads(config.get_json("listen/endpoints"))
+    assert listen and all(endpoint.startswith("tls/") for endpoint in listen)
     for name, service in client_services(compose_tls).items():
+        identity = service["build"]["target"]  # perception-gpu is perception
         env = service["environment"]
         assert env["LENSDFF_ZENOH_CONNECT"] == TLS_ROUTER_ENDPOINT, name
-        config_dir = str(Path(env["LENSDFF_ZENOH_CONFIG"]).parent)
-        assert config_dir in {_mount_target(v) for v in service["volumes"]}, name
+        assert env["LENSDFF_ZENOH_CONFIG"] == f"/certs/{identity}/client.json5", name
+        certs = [v for v in service["volumes"] if _mount_target(v).startswith("/certs")]
+        # Its own identity folder only, read-only: no other service's key in the container.
+        assert certs == [f"./docker/zenoh/certs/{identity}:/certs/{identity}:ro"], name
     assert "demo-store:/data" in compose_tls["services"]["distill"]["volumes"]
     assert compose_tls["services"]["evaluator"]["environment"]["LENSDFF_EVAL_WORKERS"]
+
+
+def _acl() -> tuple[dict[str, dict[str, Any]], dict[str, set[str]]]:
+    """router-tls.json5's rules by id, and each CN's rule ids."""
+    acl = json.loads(zenoh.Config.from_file(str(ROUTER_CONFIGS[1])).get_json("access_control"))
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    rules = {rule["id"]: rule for rule in acl["rules"]}
+    assert all(rule["permission"] == "allow" for rule in rules.values())
+    subjects = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
+    granted: dict[str, set[str]] = {}
+    for policy in acl["policies"]:
+        for subject in policy["subjects"]:
+            for cn in subjects[subject]:
+                granted.setdefault(cn, set()).update(policy["rules"])
+    return rules, granted
+
+
+def _allowed(rules: dict[str, dict[str, Any]], ids: set[str], message: str, flow: str) -> set[str]:
+    return {
+        key
+        for i in ids
+        if message in rules[i]["messages"] and flow in rules[i]["flows"]
+        for key in rules[i]["key_exprs"]
+    }
+
+
+def test_the_tls_router_lets_each_service_serve_its_own_keys_only() -> None:
+    rules, granted = _acl()
+    prefix = DEFAULT_PREFIX
+    for service in SERVICES:
+        ids = granted[f"lensdff-{service}"]
+        assert _allowed(rules, ids, "declare_queryable", "ingress") == {f"{prefix}/{service}/**"}
+        assert _allowed(rules, ids, "reply", "ingress") == {f"{prefix}/{service}/**"}
+        assert _allowed(rules, ids, "liveliness_token", "ingress") == {
+            KeySpace(prefix).liveliness(service, "*")
+        }
+        assert _allowed(rules, ids, "query", "ingress") == {f"{prefix}/**"}  # it calls others
+        for message in ("put", "delete", "declare_subscriber"):
+            assert not _allowed(rules, ids, message, "ingress"), (service, message)
+    # A client only queries: no queryable, no reply of its own, no token, nothing published.
+    for cn in ("lensdff-client", "lensdff-reader"):
+        for message in ("declare_queryable", "reply", "liveliness_token", "put", "delete"):
+            assert not _allowed(rules, granted[cn], message, "ingress"), (cn, message)
+    assert _allowed(rules, granted["lensdff-client"], "query", "ingress") == {f"{prefix}/**"}
+    # The read-only client queries exactly the verbs a request without the client's
+    # attachment (HTTP) may call, whatever the request says (shared/access.py).
+    reads = {
+        f"{prefix}/{'*' if service == '*' else service}/{verb}"
+        for service, verbs in HTTP_READS.items()
+        for verb in verbs
+    }
+    assert _allowed(rules, granted["lensdff-reader"], "query", "ingress") == reads
+    # Routers trust each other for the stack's keys (each checks its own sessions).
+    assert _allowed(rules, granted["lensdff-router"], "declare_queryable", "ingress") == {
+        f"{prefix}/**"
+    }
 
 
 def test_interpolation_follows_compose() -> None:

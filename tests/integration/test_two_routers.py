@@ -4,6 +4,9 @@ Router A ("the GPU host") has perception alone; router B ("the robot host") link
 has distill, planner and evaluator. Each service knows only its own router's endpoint, so
 every request below between the two sides crosses the router link, including the
 planner's calls to perception during a `grasp`.
+
+The last test runs the layout under the TLS profile: mutual TLS and the routers' access
+control, with light services (health and ping) under their identities.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import signal
 import subprocess
 import sys
 import time
+import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,10 +25,19 @@ import numpy as np
 import pytest
 from conftest import make_stack
 from deploy.grasp_check import record_then_grasp
+from deploy.tls_profile import (
+    client_as,
+    make_certs,
+    open_router,
+    router_config,
+    settings_as,
+    start_service,
+    wait_answers,
+)
 from lensdff.app.stack import LocalStack, free_port, tail
 from lensdff.shared import messages as m
 from lensdff.shared.client import Client
-from lensdff.shared.errors import UnavailableError
+from lensdff.shared.errors import RequestTimeoutError, UnavailableError
 from lensdff.shared.keys import SERVICES
 
 pytestmark = pytest.mark.slow
@@ -150,3 +163,42 @@ def test_the_link_is_what_carries_the_requests(tmp_path: Path) -> None:
     finally:
         lone_router.down()
         gpu_host.down()
+
+
+def test_two_tls_routers_carry_requests_and_keep_each_identity_to_its_keys(
+    tmp_path: Path,
+) -> None:
+    """The same layout under the TLS profile (docs/deployment.md, "Two routers with TLS"):
+    routers A and B on router-tls.json5, each with its own router certificate, B linked
+    to A with it; perception (its identity) on A; on B a client and the read-only client,
+    and distill's identity running a planner. Requests cross the link with mutual TLS, and
+    each router enforces the rules for the sessions linked to it."""
+    certs = make_certs(tmp_path / "certs", "gpu", "robot")
+    prefix = f"tls-{uuid.uuid4().hex[:8]}"
+    a, b = f"tls/localhost:{free_port()}", f"tls/localhost:{free_port()}"
+    router_a = open_router(router_config(certs, tmp_path, prefix, "gpu"), a)
+    router_b = open_router(router_config(certs, tmp_path, prefix, "robot"), b, connect=(a,))
+    perception = start_service("perception", settings_as(certs, "perception", a, prefix))
+    impostor = start_service("planner", settings_as(certs, "distill", b, prefix))
+    try:
+        with (
+            client_as(certs, "client", b, prefix) as client,
+            client_as(certs, "reader", b, prefix) as reader,
+            client_as(certs, "client", a, prefix) as gpu_client,
+        ):
+            wait_answers(client, "perception")
+            payload = np.random.default_rng(2).integers(0, 256, PING_BYTES, np.uint8)
+            echo = client.request("perception", "ping", m.PingRequest(payload=payload))
+            assert isinstance(echo, m.PingReply) and np.array_equal(echo.payload, payload)
+            assert reader.request("perception", "health", timeout_s=5).service == "perception"
+            # The read-only identity's ping is refused by router B, its own router.
+            with pytest.raises((UnavailableError, RequestTimeoutError)):
+                reader.request("perception", "ping", m.PingRequest(), timeout_s=1.5)
+            # Router B refused the impostor's planner keys: router A never learns of them.
+            with pytest.raises((UnavailableError, RequestTimeoutError)):
+                gpu_client.request("planner", "health", timeout_s=1.5)
+    finally:
+        impostor.stop()
+        perception.stop()
+        router_b.close()
+        router_a.close()
