@@ -10,19 +10,26 @@ import pytest
 from lensdff.app.stack import LocalStack, free_port
 from lensdff.shared.client import Client
 from lensdff.shared.keys import SERVICES
+from lensdff.shared.messages import MAX_PING_DELAY_S
 
 
 def make_stack(
     run_dir: Path, services: tuple[str, ...] = SERVICES, env: dict[str, str] | None = None
 ) -> LocalStack:
     """A stack on a free loopback port under a unique prefix, so runs never cross-talk,
-    with its demo store in the run folder (never the user's)."""
+    with its demo store in the run folder (never the user's). Its services grant `ping`
+    delays up to the message's maximum (a debug setting, off in a real stack): the tests
+    hold workers with them."""
     return LocalStack(
         run_dir=run_dir,
         port=free_port(),
         prefix=f"test-{uuid.uuid4().hex[:8]}",
         services=services,
-        env={"LENSDFF_DATA_DIR": str(run_dir / "data"), **(env or {})},
+        env={
+            "LENSDFF_DATA_DIR": str(run_dir / "data"),
+            "LENSDFF_DEBUG_PING_DELAY_S": str(MAX_PING_DELAY_S),
+            **(env or {}),
+        },
     )
 
 

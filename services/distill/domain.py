@@ -48,6 +48,7 @@ from lensdff.distill.views import (
     check_cloud,
     fuse_views,
 )
+from lensdff.shared.deadline import check_deadline
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.grasping.features import FeatureField
 from lensdff.shared.messages import CLOUD_VOXEL_M, RetrievalRule
@@ -233,6 +234,7 @@ def align(
     f_demo and the test side on f_test, else both on (f_demo + f_test) / 2 (Eq. 2).
     """
     _check_mode(mode)
+    check_deadline("before aligning the fields")
     if not np.isfinite(tau) or not -1.0 <= tau <= 1.0:
         raise BadRequestError(f"tau must be a cosine in [-1, 1], got {tau}")
     demo = check_cloud(demo, "demo cloud")

@@ -54,6 +54,7 @@ from typing import Any
 
 import numpy as np
 from lensdff.distill.views import Cloud
+from lensdff.shared.deadline import check_deadline
 from lensdff.shared.errors import BadRequestError, NotFoundError, UnavailableError
 from lensdff.shared.messages import (
     MAX_VALIDATION_GRASPS,
@@ -530,8 +531,12 @@ class DemoStore:
     def _write(
         self, records: builtins.list[DemoRecord], generated_id: bool = False
     ) -> builtins.list[DemoRecord]:
-        """Insert `records` in one transaction, all or none; returns them as written."""
+        """Insert `records` in one transaction, all or none; returns them as written.
+
+        Serving a request whose deadline has passed (its caller was told `timeout` and
+        may send the demo again), nothing is written: `RequestTimeoutError`."""
         with self._lock:
+            check_deadline("before writing to the demo store (nothing was written)")
             try:
                 self._conn.execute("BEGIN IMMEDIATE")
                 try:

@@ -9,7 +9,9 @@ Frames, shapes, dtypes: `points_world` (N, 3) float32 metres, `normals_world` (N
 float32 unit, `colors_rgb` (N, 3) uint8, `features` (N, D) float32 (float16 accepted where
 noted), as the vision-language backend gives them (unit norm per point, un-aligned).
 
-No torch here: the demo store (`store.py`) and its offline tool import `Cloud`.
+No torch here: the demo store (`store.py`) and its offline tool import `Cloud`. Serving a
+request, fusion stops with the typed `timeout` at the request's deadline (between views'
+pruning passes, before downsampling; `lensdff.shared.deadline`, a no-op outside one).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from lensdff.shared.deadline import check_deadline
 from lensdff.shared.errors import BadRequestError
 from scipy.spatial import cKDTree
 
@@ -162,6 +165,7 @@ def fuse_views(
         logger.debug("cross-view pruning kept %d of %d points", keep.sum(), keep.size)
         fused = _select(fused, keep)
     if voxel_m is not None:
+        check_deadline("after fusing the views, before downsampling")
         fused = voxel_downsample(fused, voxel_m)
     return fused
 
@@ -185,6 +189,7 @@ def _cross_view_support(cloud: Cloud, radius_m: float, min_neighbours: int) -> n
     assert cloud.view_index is not None
     support = np.zeros(cloud.num_points, dtype=np.int64)
     for view in np.unique(cloud.view_index):
+        check_deadline(f"while pruning the fused views (at view {int(view)})")
         in_view = cloud.view_index == view
         tree = cKDTree(cloud.points_world[in_view])
         others = ~in_view

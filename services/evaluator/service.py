@@ -86,6 +86,7 @@ class EvaluatorService(Service):
             [request.target] * count,
             request.grasps,
             [self.protocol] * count,
+            what="trials",
         )
         return EvaluateReply(results=results)
 

@@ -13,6 +13,10 @@
 `held_s` is the time held beyond what a free fall over `drop_distance_m` takes, so an
 object the hand does not touch scores 0 s.
 
+Every simulation step first checks the deadline of the request being served
+(`lensdff.shared.deadline.check_deadline`; no deadline outside a request): a trial past it
+stops with the typed `timeout` instead of simulating for nobody.
+
 Building a world (the objects' meshes, the hand's URDF) is a large part of a missed
 trial, so a `WorldCache` can build each scene once, in its own client, with the hand
 loaded, and save that state (`saveState`); every trial starts with `restoreState`. The
@@ -32,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet
 from lensdff.evaluator.config import TrialProtocol
+from lensdff.shared.deadline import check_deadline
 from lensdff.shared.hand.params import JOINT_LOWER_RAD, JOINT_UPPER_RAD
 from lensdff.shared.hand.pybullet_hand import (
     PybulletHand,
@@ -232,6 +237,7 @@ def close_fingers(
     goal = np.asarray(grasp.joints_target_rad)
     contacts = 0
     for step in range(close_steps):
+        check_deadline("while the fingers closed")
         alpha = min(1.0, (step + 1) / (protocol.close_ramp_fraction * close_steps))
         drive_joints(hand, pre + alpha * (goal - pre), protocol.joint_force_scale)
         pybullet.stepSimulation(physicsClientId=client_id)
@@ -282,6 +288,7 @@ def run_trial(
     # Motor targets persist from step to step: set them once.
     drive_joints(hand, np.asarray(grasp.joints_target_rad), protocol.joint_force_scale)
     for step in range(hold_steps):
+        check_deadline("during the hold")
         pybullet.stepSimulation(physicsClientId=client_id)
         moved = _object_origin_world(target_object) - start_world
         if float(moved @ moved) > protocol.drop_distance_m**2:

@@ -17,7 +17,8 @@ import logging
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 
 import numpy as np
 from lensdff.perception.backend import VisionLanguageBackend, load_backend
@@ -26,8 +27,9 @@ from lensdff.perception.geometric import make_segmenter
 from lensdff.perception.segment import segment
 from lensdff.perception.select import known_part_names, library_category_check, names_a_part
 from lensdff.perception.vocabulary import trained_vocabulary
+from lensdff.shared import deadline as request_deadline
 from lensdff.shared.config import RuntimeSettings
-from lensdff.shared.errors import BadRequestError
+from lensdff.shared.errors import BadRequestError, RequestTimeoutError
 from lensdff.shared.messages import (
     ObjectCloud,
     PerceiveReply,
@@ -93,9 +95,24 @@ class PerceptionService(Service):
         known = "trained categories" if trained_vocabulary(self.backend) else "library names"
         return f"on ({len(self.category_check.names)} {known})"
 
+    @contextmanager
+    def _model(self) -> Iterator[None]:
+        """Hold the model lock, taken within the request's deadline: a request that waited
+        for the model past it is a `timeout` before any forward pass (its caller is gone)."""
+        remaining = request_deadline.remaining_s()
+        if not self._model_lock.acquire(timeout=-1 if remaining is None else max(0.0, remaining)):
+            raise RequestTimeoutError(
+                "the request ran past its deadline while waiting for the model (other "
+                "requests held it); send it with a longer timeout_s or retry later"
+            )
+        try:
+            yield
+        finally:
+            self._model_lock.release()
+
     def embed_text(self, request: TextRequest) -> TextFeatures:
         prompts = [check_prompt(p) for p in request.prompts]
-        with self._model_lock:
+        with self._model():
             features = self.backend.encode_text(prompts)
         return TextFeatures(backend=self.backend.name, features=features.astype(np.float32))
 
@@ -103,9 +120,10 @@ class PerceptionService(Service):
         prompt = check_prompt(request.prompt)
         view = request.observation
         started = time.perf_counter()
-        with self._model_lock:
+        with self._model():
             language = self.backend.encode_text([prompt])[0].astype(np.float32)
             text_s = time.perf_counter() - started
+            request_deadline.check_deadline("after the prompt's language feature")
             found = segment(
                 view.rgb,
                 view.depth_m,

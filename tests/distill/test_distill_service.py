@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +14,8 @@ from lensdff.distill.service import DistillService
 from lensdff.distill.views import Cloud
 from lensdff.shared import messages as m
 from lensdff.shared.config import RuntimeSettings
-from lensdff.shared.errors import BadRequestError, NotFoundError
+from lensdff.shared.deadline import within
+from lensdff.shared.errors import BadRequestError, NotFoundError, RequestTimeoutError
 
 D = 16
 
@@ -179,3 +182,29 @@ def test_validated_retrieval_follows_the_tallies_and_language_ignores_them(
     assert language.demo.demo_id == best and language.retrieval_validated == {}
     with pytest.raises(NotFoundError, match="no-such-demo"):
         service.set_validation(m.DemoValidationRequest(demo_id="no-such-demo", held=1, grasps=2))
+
+
+def test_past_its_deadline_a_demo_is_not_stored_and_field_stops(service: DistillService) -> None:
+    """A request whose deadline has passed stops with `timeout`: `demos/add` writes nothing
+    (its caller may send the demo again), `field` does not align."""
+    rng = np.random.default_rng(1)
+    backend = "embedded-minilm-v1@00000000"
+    with within(time.monotonic() - 0.01), pytest.raises(RequestTimeoutError):
+        _add(service, backend, rng)
+    assert service.list(m.DemoListRequest()).demos == []
+    stored = _add(service, backend, rng)  # outside a request: no deadline
+    # The store itself checks before it writes (a deadline passed while fusing, or while
+    # waiting for the store's lock).
+    copy = replace(service.store.get(stored), demo_id=None)
+    with within(time.monotonic() - 0.01), pytest.raises(RequestTimeoutError, match="nothing"):
+        service.store.add(copy)
+    assert [d.demo_id for d in service.list(m.DemoListRequest()).demos] == [stored]
+    request = m.FieldRequest(
+        primitive="tripod",
+        backend=backend,
+        test_views=[_cloud(rng), _cloud(rng)],
+        test_language_feature=_unit(rng),
+    )
+    with within(time.monotonic() - 0.01), pytest.raises(RequestTimeoutError):
+        service.field(request)
+    assert service.field(request).demo_field.scalars is not None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -10,8 +11,10 @@ from grasps import can_wrap
 from lensdff.evaluator.checks import check_grasps, check_target
 from lensdff.evaluator.config import TrialProtocol
 from lensdff.evaluator.trials import WorldCache, run_trial
+from lensdff.evaluator.workers import SimulationPool, trial_job
 from lensdff.shared.codec import encode_frame
-from lensdff.shared.errors import BadRequestError
+from lensdff.shared.deadline import within
+from lensdff.shared.errors import BadRequestError, RequestTimeoutError
 from lensdff.shared.messages import EvaluateReply, GraspResult, Scene
 from lensdff.shared.sim.scene import make_scene
 
@@ -139,3 +142,45 @@ def test_joints_out_of_limits_and_unknown_targets_are_bad_requests(can_scene: Sc
         )
     with pytest.raises(BadRequestError, match="not in scene"):
         check_target(can_scene, "mug")
+
+
+def test_a_trial_past_the_requests_deadline_stops_within_a_step(
+    can_scene: Scene, worlds: WorldCache
+) -> None:
+    """A held wrap simulates about a second; with 0.2 s left it stops with `timeout`."""
+    started = time.monotonic()
+    with within(started + 0.2), pytest.raises(RequestTimeoutError, match="past its deadline"):
+        run_trial(can_scene, "soup can", can_wrap(can_scene), PROTOCOL, worlds)
+    assert time.monotonic() - started < 0.4
+    # The same cached world still serves the next trial, outside any request.
+    assert run_trial(can_scene, "soup can", can_wrap(can_scene), PROTOCOL, worlds).held_s == 3.0
+
+
+def test_an_expired_evaluate_frees_the_trial_workers(can_scene: Scene) -> None:
+    """The pool stops waiting at the deadline and cancels the trials not yet started, and
+    the running one, in its worker process, stops within a step: the next request's trial
+    runs at once, not after the rest of the running trial (~2 s with a 6 s hold) nor after
+    the cancelled ones."""
+    pool = SimulationPool(1)
+    long_hold = TrialProtocol(hold_duration_s=6.0)
+    try:
+        missed = can_wrap(can_scene, offset_world=np.array([-0.10, 0.0, 0.0]))
+        pool.map(trial_job, [can_scene], ["soup can"], [missed], [PROTOCOL])  # warm the worker
+        held = [can_wrap(can_scene)] * 10
+        started = time.monotonic()
+        with within(started + 0.5), pytest.raises(RequestTimeoutError, match=r"after 0 of 10"):
+            pool.map(
+                trial_job,
+                [can_scene] * 10,
+                ["soup can"] * 10,
+                held,
+                [long_hold] * 10,
+                what="trials",
+            )
+        timed_out = time.monotonic()
+        assert timed_out - started < 0.8
+        (result,) = pool.map(trial_job, [can_scene], ["soup can"], [missed], [PROTOCOL])
+        assert result.held_s == 0.0
+        assert time.monotonic() - timed_out < 0.8
+    finally:
+        pool.shutdown(wait=True)

@@ -11,6 +11,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -167,29 +169,144 @@ def test_nan_and_inf_in_arrays_are_bad_requests(client: Client) -> None:
         codec.decode(poisoned, m.PerceiveRequest)
 
 
-def test_full_queue_refuses_at_once_with_busy(tmp_path) -> None:
+@pytest.fixture(scope="module")
+def one_worker(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LocalStack]:
+    """A planner with one worker and one queue slot (capacity 2), ping limited to 1 MB."""
     local = make_stack(
-        tmp_path, services=("planner",), env={"LENSDFF_WORKERS": "1", "LENSDFF_QUEUE_SIZE": "0"}
+        tmp_path_factory.mktemp("one-worker"),
+        services=("planner",),
+        env={
+            "LENSDFF_WORKERS": "1",
+            "LENSDFF_QUEUE_SIZE": "1",
+            "LENSDFF_MAX_PAYLOAD": "ping=1MB",
+        },
     )
     local.up(timeout_s=120)
     try:
-        with local.connect() as client:
-            slow = threading.Thread(
-                target=lambda: client.request(
-                    "planner", "ping", m.PingRequest(delay_s=3), timeout_s=10
-                )
-            )
-            slow.start()
-            time.sleep(0.5)
-            started = time.monotonic()
-            with pytest.raises(BusyError, match="at capacity"):
-                client.request("planner", "ping", m.PingRequest(), timeout_s=10)
-            assert time.monotonic() - started < 1.0
-            health = client.request("planner", "health")  # answered even while saturated
-            assert isinstance(health, m.Health) and health.queue_depth == 1
-            slow.join()
+        yield local
     finally:
         local.down()
+
+
+def _call(target: Callable[[], object]) -> tuple[threading.Thread, dict[str, object]]:
+    """Run `target` in a thread; its reply or typed error lands in the dict."""
+    outcome: dict[str, object] = {}
+
+    def run() -> None:
+        try:
+            outcome["reply"] = target()
+        except LensdffError as error:
+            outcome["error"] = error
+        outcome["finished"] = time.monotonic()
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    return thread, outcome
+
+
+def test_full_queue_is_busy_at_once_and_oversize_is_bad_request_before_admission(
+    one_worker: LocalStack,
+) -> None:
+    """The worker and the queue slot held by two pings (each ending at its 2.5 s
+    deadline): a third request is `busy` at once; an oversize one is `bad_request` at once,
+    not `busy`, and takes no slot (its size is checked when it arrives)."""
+    with one_worker.connect() as client:
+        holders = [
+            _call(
+                lambda: client.request("planner", "ping", m.PingRequest(delay_s=10), timeout_s=2.5)
+            )
+            for _ in range(2)
+        ]
+        time.sleep(0.5)
+        started = time.monotonic()
+        with pytest.raises(BusyError, match="at capacity"):
+            client.request("planner", "ping", m.PingRequest(), timeout_s=10)
+        assert time.monotonic() - started < 1.0
+        started = time.monotonic()
+        with pytest.raises(BadRequestError, match="exceeds the 1000000-byte limit"):
+            client.request_bytes("planner", "ping", bytes(2_000_000), timeout_s=10)
+        assert time.monotonic() - started < 1.0
+        health = client.request("planner", "health")  # answered even while saturated
+        assert isinstance(health, m.Health) and health.queue_depth == 2
+        for thread, outcome in holders:
+            thread.join(timeout=10)
+            assert isinstance(outcome.get("error"), RequestTimeoutError), outcome
+
+
+def test_an_expired_request_frees_its_worker_within_a_second(one_worker: LocalStack) -> None:
+    """A 10 s ping sent with timeout_s=1 stops at its deadline: the one worker serves the
+    next request at once instead of 9 s later."""
+    with one_worker.connect() as client:
+        started = time.monotonic()
+        with pytest.raises(RequestTimeoutError):
+            client.request("planner", "ping", m.PingRequest(delay_s=10), timeout_s=1)
+        assert time.monotonic() - started < 1.5
+        reply = client.request("planner", "ping", m.PingRequest(), timeout_s=3)
+        assert isinstance(reply, m.PingReply)
+        assert time.monotonic() - started < 2.0
+        health = client.request("planner", "health")
+        assert isinstance(health, m.Health) and health.queue_depth == 0
+
+
+def test_a_request_that_expired_in_the_queue_is_answered_timeout_not_run(
+    one_worker: LocalStack,
+) -> None:
+    """A request whose own deadline (0.5 s, from its attachment) passed while it waited
+    behind a 2 s one is answered `timeout` without its handler running. Sent as a bare
+    get that waits 5 s, so the caller hears the service's answer."""
+    with one_worker.connect() as client:
+        holder, held = _call(
+            lambda: client.request("planner", "ping", m.PingRequest(delay_s=10), timeout_s=2)
+        )
+        time.sleep(0.3)
+        started = time.monotonic()
+        replies = list(
+            client.session.get(
+                client.keys.verb("planner", "ping"),
+                payload=b"{}",
+                attachment=b'{"timeout_s": 0.5}',
+                timeout=5,
+            )
+        )
+        waited = time.monotonic() - started
+        assert len(replies) == 1 and replies[0].err is not None
+        error = m.ErrorReply.model_validate_json(replies[0].err.payload.to_bytes())
+        assert error.code == "timeout", error
+        assert "in the queue, past its deadline" in error.message and "not run" in error.message
+        assert 1.0 < waited < 3.0  # answered when the worker came free, at the 2 s one's end
+        holder.join(timeout=10)
+        assert isinstance(held.get("error"), RequestTimeoutError), held
+    log = Path(one_worker.processes["planner"].log_path).read_text()
+    assert "planner/ping expired in the queue" in log
+
+
+def test_an_expired_evaluate_frees_the_trial_workers(client: Client) -> None:
+    """40 held trials (~20 s on two trial workers) asked with timeout_s=1.5: the
+    evaluator stops at the deadline, so a one-trial evaluate right after is answered at
+    once, not behind the 38 or so trials nobody waits for."""
+    from grasps import can_wrap
+
+    scene = client.request(
+        "evaluator", "scene", m.SceneRequest(seed=3, objects=["soup can"], n_objects=1)
+    )
+    assert isinstance(scene, m.SceneReply)
+    held = m.EvaluateRequest(
+        scene=scene.scene, target="soup can", grasps=[can_wrap(scene.scene)] * 40
+    )
+    started = time.monotonic()
+    with pytest.raises(RequestTimeoutError):
+        client.request("evaluator", "evaluate", held, timeout_s=1.5)
+    timed_out = time.monotonic()
+    assert timed_out - started < 2.0
+    missed = can_wrap(scene.scene, offset_world=np.array([-0.10, 0.0, 0.0]))
+    reply = client.request(
+        "evaluator",
+        "evaluate",
+        m.EvaluateRequest(scene=scene.scene, target="soup can", grasps=[missed]),
+        timeout_s=10,
+    )
+    assert isinstance(reply, m.EvaluateReply) and reply.results[0].held_s == 0.0
+    assert time.monotonic() - timed_out < 1.5
 
 
 def test_service_killed_mid_request_gives_typed_error_not_hang(private_stack: LocalStack) -> None:
