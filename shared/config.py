@@ -81,6 +81,10 @@ ENV: dict[str, tuple[str, str]] = {
         "payload limits per verb, e.g. 'ping=16MiB,*=64MiB' (oversize is refused undecoded)",
     ),
     "SHUTDOWN_GRACE_S": ("--shutdown-grace-s", "time in-flight requests get on SIGTERM"),
+    "DEBUG_PING_DELAY_S": (
+        "--debug-ping-delay-s",
+        "debugging: grant ping delays up to this many seconds (default 0: the 1 s cap)",
+    ),
     "LOG_LEVEL": ("--log-level", "DEBUG, INFO (default), WARNING"),
 }
 
@@ -158,6 +162,8 @@ class RuntimeSettings:
     max_payload: dict[str, int] = field(default_factory=dict)
     shutdown_grace_s: float = 10.0
     log_level: str = "INFO"
+    # Longest `ping` delay granted beyond verbs.PING_DELAY_CAP_S (0: none); debugging only.
+    debug_ping_delay_s: float = 0.0
 
     def payload_limit(self, verb: str, default: int) -> int:
         return self.max_payload.get(verb, self.max_payload.get("*", default))
@@ -187,6 +193,7 @@ class RuntimeEnv(Settings):
     queue_size: int = Field(16, ge=0)
     max_payload: Annotated[dict[str, int], NoDecode, BeforeValidator(_payload_limits)] = {}
     shutdown_grace_s: float = Field(10.0, ge=0)
+    debug_ping_delay_s: float = Field(0.0, ge=0, allow_inf_nan=False)
     log_level: Annotated[
         Literal["DEBUG", "INFO", "WARNING", "ERROR"],
         BeforeValidator(lambda value: value.upper() if isinstance(value, str) else value),
@@ -227,4 +234,5 @@ def runtime_settings(
         max_payload=dict(read.max_payload),
         shutdown_grace_s=read.shutdown_grace_s,
         log_level=read.log_level,
+        debug_ping_delay_s=read.debug_ping_delay_s,
     )

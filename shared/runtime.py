@@ -3,19 +3,29 @@
 A `Service` opens a Zenoh session (retrying until the router is up), declares one
 queryable per verb at `<prefix>/<service>/<verb>` and a liveliness token, and answers:
 
-* Zenoh's callback thread only admits a query: it is handed to a bounded worker pool, or
-  refused at once with a typed `busy` error when the queue is full (never blocked), or
-  when the caller's timeout (sent in the query's attachment, `RequestMeta`) would run out
-  before the work queued ahead of it and its own (estimated from the verb's recent
-  service times) is done. A request that still waited past its caller's timeout is
-  dropped unanswered-for-nobody with a `busy` error instead of being worked on.
-* Handlers run inside the caller's budget: their own calls to other services are cut
-  to it (`deadline_scope`), so a slow dependency is reported before the caller gives up.
-* A worker checks the payload size before decoding, decodes with the wire codec, calls
-  the handler, and replies; every failure becomes a typed error sent with `reply_err`.
-  Each query is always finished (`with query:`), so no caller waits for its timeout.
+* Zenoh's callback thread only admits a query: it checks the attachment (`RequestMeta`)
+  and the payload's size against the verb's limit (an oversize request is a
+  `bad_request` at once: it never takes a queue slot or a worker), then hands it to a
+  bounded worker pool, or refuses it at once with a typed `busy` error when the queue is
+  full (never blocked), or when its deadline would pass before the work queued ahead of
+  it and its own (estimated from the verb's recent service times) is done.
+* Every request has a deadline: the caller's `timeout_s`, else the verb's
+  `default_timeout_s` (`shared/verbs.py`). A request still queued at its deadline is
+  answered `timeout` without running (nobody waits for it any more).
+* Handlers run inside that deadline: `lensdff.shared.deadline` holds it, so a long
+  handler stops with the typed `timeout` between trials or iterations
+  (`check_deadline()`), and their own calls to other services are cut to it
+  (`deadline_scope`), so a slow dependency is reported before the caller gives up.
+* A worker decodes with the wire codec, checks the request's cost against the verb's
+  caps (`check_cost`), calls the handler, and replies; every failure becomes a typed
+  error sent with `reply_err`. Each query is always finished (`with query:`), so no
+  caller waits for its timeout.
 * SIGTERM/SIGINT stop admitting work, give in-flight requests `shutdown_grace_s`, then
   close the session.
+
+Zenoh does not tell a queryable that its querier has gone (zenoh-python 1.x's `Query`
+has no such signal; a querier's cancellation only drops its own reply callback), so the
+deadline is what frees a worker whose caller has left.
 """
 
 from __future__ import annotations
@@ -35,15 +45,22 @@ from typing import Any, ClassVar
 
 import zenoh
 from lensdff.shared import __version__
+from lensdff.shared import deadline as request_deadline
 from lensdff.shared.access import check_http_access
 from lensdff.shared.client import Client, RequestMeta, deadline_scope
 from lensdff.shared.codec import ENCODING_JSON, decode, encode_for_send
 from lensdff.shared.config import RuntimeSettings, add_runtime_arguments, runtime_settings
-from lensdff.shared.errors import BadRequestError, BusyError, InternalError, LensdffError
+from lensdff.shared.errors import (
+    BadRequestError,
+    BusyError,
+    InternalError,
+    LensdffError,
+    RequestTimeoutError,
+)
 from lensdff.shared.keys import KeySpace
 from lensdff.shared.messages import ErrorReply, Health, HealthRequest, PingReply, PingRequest
 from lensdff.shared.session import open_session
-from lensdff.shared.verbs import VerbContract, contract
+from lensdff.shared.verbs import PING_DELAY_CAP_S, VerbContract, check_cost, contract
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +76,9 @@ class _Admitted:
 
     verb: str
     estimate_s: float  # expected handler time when admitted
-    deadline: float | None  # monotonic time the caller stops waiting; None: unknown
+    deadline: float  # monotonic time it must be answered by (caller's timeout or default)
+    timeout_s: float  # that deadline, relative to arrival
+    caller_timeout: bool  # whether the caller named it (else the verb's default)
     admitted: float  # monotonic time it was admitted
     started: float | None = None  # monotonic time a worker took it
 
@@ -198,6 +217,7 @@ class Service:
             try:
                 attachment = query.attachment
                 meta = RequestMeta.parse(attachment.to_bytes() if attachment is not None else None)
+                self._check_size(query, verb_contract)
             except BadRequestError as error:
                 error.service, error.verb = self.name, verb_contract.name
                 log.info("%s/%s refused a bad request: %s", self.name, verb_contract.name, error)
@@ -206,11 +226,17 @@ class Service:
             if verb_contract.inline:
                 self._answer(query, key, verb_contract, handler, meta)
                 return
-            deadline = None if meta.timeout_s is None else received + meta.timeout_s
+            caller_timeout = meta.timeout_s is not None
+            timeout_s = (
+                meta.timeout_s if meta.timeout_s is not None else verb_contract.default_timeout_s
+            )
+            deadline = received + timeout_s
             with self._in_flight_changed:
-                refusal = self._admission_refusal(verb_contract.name, deadline, received)
+                refusal = self._admission_refusal(
+                    verb_contract.name, deadline, received, caller_timeout
+                )
                 if refusal is None:
-                    ticket = self._admit(verb_contract.name, deadline)
+                    ticket = self._admit(verb_contract.name, deadline, timeout_s, caller_timeout)
             if refusal is not None:
                 self._refuse(query, BusyError(refusal, service=self.name, verb=verb_contract.name))
                 return
@@ -219,7 +245,20 @@ class Service:
 
         return admit
 
-    def _admission_refusal(self, verb: str, deadline: float | None, now: float) -> str | None:
+    def _check_size(self, query: zenoh.Query, verb_contract: VerbContract) -> None:
+        """BadRequestError when the payload is over the verb's limit (nothing decoded)."""
+        payload = query.payload
+        size = len(payload) if payload is not None else 0
+        limit = self.settings.payload_limit(verb_contract.name, verb_contract.max_payload_bytes)
+        if size > limit:
+            raise BadRequestError(
+                f"payload of {size} bytes exceeds the {limit}-byte limit of "
+                f"{self.name}/{verb_contract.name} (configurable with LENSDFF_MAX_PAYLOAD)"
+            )
+
+    def _admission_refusal(
+        self, verb: str, deadline: float, now: float, caller_timeout: bool
+    ) -> str | None:
         """Why a request must be refused now (None: admit it). Holds `_in_flight_changed`."""
         if self._stop.is_set():
             return f"{self.name} is shutting down; retry on another instance or later"
@@ -228,24 +267,30 @@ class Service:
                 f"{self.name} is at capacity ({self._capacity} requests in work or queued); "
                 "retry later or add workers (LENSDFF_WORKERS)"
             )
-        if deadline is None or self._in_flight < self.settings.workers:
-            return None  # a free worker takes it at once (or the caller set no timeout)
+        if self._in_flight < self.settings.workers:
+            return None  # a free worker takes it at once
         ahead_s = sum(a.remaining_work_s(now) for a in self._admitted.values())
         expected_s = ahead_s / self.settings.workers + self._service_time_s.get(verb, 0.0)
         if now + expected_s > deadline:
+            whose = "the caller's timeout" if caller_timeout else f"the default timeout of {verb}"
             return (
-                f"{self.name} would not finish {verb} within the caller's timeout of "
+                f"{self.name} would not finish {verb} within {whose} of "
                 f"{deadline - now:.3g} s: about {expected_s:.3g} s of work is queued with it "
                 f"({self._in_flight} requests); retry later or with a longer timeout"
             )
         return None
 
-    def _admit(self, verb: str, deadline: float | None) -> int:
+    def _admit(self, verb: str, deadline: float, timeout_s: float, caller_timeout: bool) -> int:
         """Count a request in (holds `_in_flight_changed`); returns its ticket."""
         self._in_flight += 1
         ticket = next(self._tickets)
         self._admitted[ticket] = _Admitted(
-            verb, self._service_time_s.get(verb, 0.0), deadline, time.monotonic()
+            verb,
+            self._service_time_s.get(verb, 0.0),
+            deadline,
+            timeout_s,
+            caller_timeout,
+            time.monotonic(),
         )
         return ticket
 
@@ -267,20 +312,31 @@ class Service:
             admitted = self._admitted[ticket]
             admitted.started = started
         try:
-            if admitted.deadline is not None and started >= admitted.deadline:
-                # The caller has given up: working on it would only delay those who wait.
+            if started >= admitted.deadline:
+                # Nobody waits for it any more: running it would only delay those who do.
+                whose = (
+                    "the caller's timeout_s"
+                    if admitted.caller_timeout
+                    else f"the default deadline of {verb_contract.name}"
+                )
+                log.info(
+                    "%s/%s expired in the queue after %.3g s: not run",
+                    self.name,
+                    verb_contract.name,
+                    started - admitted.admitted,
+                )
                 self._refuse(
                     query,
-                    BusyError(
+                    RequestTimeoutError(
                         f"{self.name} is overloaded: this {verb_contract.name} request waited "
-                        f"{started - admitted.admitted:.3g} s in "
-                        "the queue, past the caller's timeout",
+                        f"{started - admitted.admitted:.3g} s in the queue, past its deadline "
+                        f"({whose}, {admitted.timeout_s:.3g} s); it was not run",
                         service=self.name,
                         verb=verb_contract.name,
                     ),
                 )
                 return
-            with deadline_scope(admitted.deadline):
+            with deadline_scope(admitted.deadline), request_deadline.within(admitted.deadline):
                 served = self._answer(query, key, verb_contract, handler, meta)
             if served:
                 elapsed = time.monotonic() - started
@@ -309,19 +365,13 @@ class Service:
         verb = verb_contract.name
         with query:
             try:
-                payload = query.payload
-                size = len(payload) if payload is not None else 0
-                limit = self.settings.payload_limit(verb, verb_contract.max_payload_bytes)
-                if size > limit:
-                    raise BadRequestError(
-                        f"payload of {size} bytes exceeds the {limit}-byte limit of "
-                        f"{self.name}/{verb} (configurable with LENSDFF_MAX_PAYLOAD)"
-                    )
+                payload = query.payload  # its size was checked at admission
                 request = decode(
                     payload.to_bytes() if payload is not None else b"", verb_contract.request
                 )
                 # A write over HTTP (no client attachment) is refused: lensdff.shared.access.
                 check_http_access(self.name, verb, request, anonymous=query.attachment is None)
+                check_cost(self.name, verb_contract, request)
                 reply = handler(request)
                 if not isinstance(reply, verb_contract.reply):
                     raise InternalError(
@@ -377,7 +427,21 @@ class Service:
 
     def _ping(self, request: PingRequest) -> PingReply:
         if request.delay_s:
-            self._stop.wait(request.delay_s)
+            cap = max(PING_DELAY_CAP_S, self.settings.debug_ping_delay_s)
+            if request.delay_s > cap:
+                raise BadRequestError(
+                    f"ping delay_s of {request.delay_s:g} s is over this service's limit of "
+                    f"{cap:g} s (longer delays are for debugging: the operator allows them "
+                    "with LENSDFF_DEBUG_PING_DELAY_S)"
+                )
+            # Wakes at the deadline (then `timeout`: the worker is free) or on shutdown.
+            end = time.monotonic() + request.delay_s
+            while (left_s := end - time.monotonic()) > 0:
+                remaining = request_deadline.remaining_s()
+                if remaining is not None and remaining <= 0:
+                    request_deadline.check_deadline("during its delay")
+                if self._stop.wait(left_s if remaining is None else min(left_s, remaining)):
+                    break
         return PingReply(service=self.name, payload=request.payload)
 
 
