@@ -87,11 +87,15 @@ def ensure_demos(
     timeout_s: float = 120.0,
     failures: DemoFailures | None = None,
     retry_failed: bool = False,
+    primitives: Collection[str] | None = None,
 ) -> list[str]:
     """Record the demos the benchmark needs that the store lacks; returns what was done.
+    Quick (not `full`): one demo for each of `primitives` (default: those of the test
+    scenes' targets).
 
     Specs whose search found no holding grasp before are skipped (`failures`, default
     `$LENSDFF_HOME/demo-failures.json`) unless `retry_failed`."""
+    needed = set(primitives) if primitives is not None else needed_primitives()
     failures = failures if failures is not None else DemoFailures()
     if retry_failed:
         failures.clear()
@@ -105,7 +109,7 @@ def ensure_demos(
     for demo_scene, spec in demo_specs() if full else quick_first(demo_specs()):
         if (spec.object_name, spec.primitive, spec.prompt) in have:
             continue
-        if not full and spec.primitive not in needed_primitives():
+        if not full and spec.primitive not in needed:
             continue
         if failure_key(spec, demo_scene.seed, str(backend), settings) in failures:
             remembered += 1
@@ -120,7 +124,7 @@ def ensure_demos(
         return [f"demo store holds {len(usable)} usable demos; nothing to record", *notes]
     # Quick: one demo per primitive is enough, so the bar counts primitives (a spec that
     # finds no grasp passes its primitive on to the next spec); full: every spec.
-    lacking = needed_primitives() - have_primitives
+    lacking = needed - have_primitives
     bar = tqdm(total=len(wanted) if full else len(lacking), desc="recording demos", unit="demo")
     for scene_spec, spec in wanted:
         if not full and spec.primitive in have_primitives:

@@ -2,11 +2,12 @@
 settings and with others, the same scenes, seeds and demos, judged by the evaluator.
 
     python benchmarks/grasp.py [--scenes test|demo] [--layouts 4] [--grasps 10]
-                               [--targets NAME,...] [--arm NAME:VAR=VALUE,...] [--home DIR]
+                               [--targets NAME,...] [--arm 'NAME:VAR=VALUE;...'] [--home DIR]
 
 It starts a stack of its own (router + the four services as processes, a free port, its
 own prefix and run dir) and stops it at the end; the demos come from `--home`'s store
-(default: a new one in the run dir), the quick demo set recorded there if it lacks one.
+(default: a new one in the run dir), the quick demo set's demo of each primitive the
+targets need recorded there if it lacks one.
 Each arm is a planner environment: `before` is the planner without successive halving
 (`LENSDFF_PLANNER_HALVING_RUNGS=`, every initial grasp optimised all its iterations),
 `after` the shipped defaults; `--arm` adds others. The planner is restarted for each arm
@@ -61,14 +62,14 @@ TIMEOUT_S = 300.0
 
 
 def arm_arg(text: str) -> tuple[str, dict[str, str]]:
-    """`--arm name:VAR=VALUE,VAR=VALUE` -> (name, environment)."""
+    """`--arm 'name:VAR=VALUE;VAR=VALUE'` -> (name, environment)."""
     name, _, assignments = text.partition(":")
     env = {}
-    for item in filter(None, assignments.split(",")):
+    for item in filter(None, assignments.split(";")):
         variable, equals, value = item.partition("=")
         if not equals or not variable.startswith("LENSDFF_"):
             raise argparse.ArgumentTypeError(
-                f"--arm takes NAME:LENSDFF_VAR=VALUE,..., got {text!r}"
+                f"--arm takes NAME:LENSDFF_VAR=VALUE;..., got {text!r}"
             )
         env[variable] = value
     if not name or name in ARMS:
@@ -182,9 +183,10 @@ def run(args: argparse.Namespace) -> dict[str, dict[str, float]]:
         print(f"starting a stack in {run_dir} (demo store in {home}) ...", flush=True)
         stack.up(timeout_s=300.0)
         with stack.connect() as client:
-            for note in ensure_demos(client, full=False):
-                print(note, flush=True)
             chosen = cases(client, args.scenes, args.layouts, args.targets)
+            primitives = {target.primitive for _, _, target, _ in chosen}
+            for note in ensure_demos(client, full=False, primitives=primitives):
+                print(note, flush=True)
             print(
                 f"{len(chosen)} targets x {len(arms)} arms, {args.grasps} grasps each", flush=True
             )
@@ -206,7 +208,9 @@ def run(args: argparse.Namespace) -> dict[str, dict[str, float]]:
                         bar.set_postfix_str(f"{name} {target.object_name}")
             bar.close()
             restart_planner(stack, arms["after"])
-            pairs = [grasp_request(s, t, v, args.grasps) for _, s, t, v in chosen[: 2 * args.pairs]]
+            # Two different requests per pair where there are enough targets.
+            wanted = [chosen[i % len(chosen)] for i in range(2 * args.pairs)] if chosen else []
+            pairs = [grasp_request(s, t, v, args.grasps) for _, s, t, v in wanted]
             ratio = concurrency(stack, pairs)
     finally:
         stack.down()
@@ -237,7 +241,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="only these objects as targets (comma-separated names)",
     )
     parser.add_argument(
-        "--arm", type=arm_arg, action="append", default=[], help="NAME:VAR=VALUE,..."
+        "--arm", type=arm_arg, action="append", default=[], help="'NAME:VAR=VALUE;...'"
     )
     parser.add_argument(
         "--pairs", type=int, default=4, help="request pairs for the concurrency figure"
@@ -245,6 +249,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--home", type=Path, default=None, help="LENSDFF_HOME of the demo store")
     parser.add_argument("--json", type=Path, default=None, help="write every outcome here")
     args = parser.parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # stop the stack on SIGTERM too
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"cpus={os.cpu_count()} load_1min={load:.1f} scenes={args.scenes}", flush=True)
     figures = run(args)

@@ -46,6 +46,7 @@ from lensdff.planner.energy import (
 from lensdff.planner.hand_points import HandPoints, opened_preshape, pushed_target
 from lensdff.planner.ranking import energy_ranked
 from lensdff.planner.sampler import SampledGrasps, check_primitive, sample_grasps
+from lensdff.shared.deadline import check_deadline
 from lensdff.shared.errors import BadRequestError
 from lensdff.shared.grasping.features import (
     FeatureField,
@@ -464,6 +465,8 @@ def _run(
     refresh_every = config.features.refresh_every
     rungs = set(config.halving_rungs) if survivors is not None else set()
     for iteration in range(config.iterations):
+        # The request's deadline (the caller's timeout): a typed timeout frees the worker.
+        check_deadline("optimising grasps")
         if iteration in rungs:
             assert survivors is not None
             keep = cut_survivors(objective, state, survivors)

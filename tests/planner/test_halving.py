@@ -150,3 +150,19 @@ def test_the_optimisation_on_cuda_matches_the_cpu(can) -> None:
         [g.energy for g in on_gpu], [g.energy for g in on_cpu], rtol=1e-3, atol=1e-5
     )
     np.testing.assert_allclose(_poses(on_gpu), _poses(on_cpu), atol=1e-3)
+
+
+def test_the_optimisation_stops_at_the_request_deadline(can) -> None:
+    """Past the request's deadline the loop stops with the typed timeout, freeing the worker."""
+    import time
+
+    from lensdff.shared.deadline import within
+    from lensdff.shared.errors import RequestTimeoutError
+
+    field, demo = can
+    started = time.monotonic()
+    with within(started + 0.3), pytest.raises(RequestTimeoutError, match="optimising"):
+        optimize(
+            field, demo, field, "cylindrical", dataclasses.replace(HALVING, iterations=100_000)
+        )
+    assert time.monotonic() - started < 2.0
