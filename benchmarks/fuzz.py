@@ -128,7 +128,8 @@ class Tally:
     def __init__(self) -> None:
         self.outcomes: Counter[str] = Counter()
         self.mutations: Counter[str] = Counter()
-        self.scalars: Counter[str] = Counter()  # scalar_leaf cases: leaf type, kind, outcome
+        # scalar_leaf and float_field cases: mutation (leaf type, value kind) -> outcome
+        self.scalars: Counter[str] = Counter()
         self.problems: Counter[str] = Counter()  # hangs, errors, unrefused
         self.examples: list[str] = []
         self.withheld = 0
@@ -180,8 +181,8 @@ def fuzz_verb(
         tally.outcomes[outcome] += 1
         base = mutation.removeprefix("near:")
         tally.mutations[base.split(":")[0]] += 1
-        if base.startswith("scalar_leaf:"):
-            tally.scalars[f"{base.removeprefix('scalar_leaf:')}->{outcome}"] += 1
+        if base.startswith(("scalar_leaf:", "float_field:")):
+            tally.scalars[f"{base}->{outcome}"] += 1
         tally.slowest_s = max(tally.slowest_s, elapsed)
         where = f"{name} {mutation}: {outcome} in {elapsed:.1f} s {detail}"
         if outcome == "timeout" or elapsed >= timeout_s:
@@ -328,7 +329,7 @@ def run(stack: LocalStack, args: argparse.Namespace, seed: int, started: bool) -
         print(f"  {text}")
     print("outcomes: " + ", ".join(f"{k} {n}" for k, n in tally.outcomes.most_common()))
     print("mutations: " + ", ".join(f"{k} {n}" for k, n in tally.mutations.most_common()))
-    print("scalar leaves: " + ", ".join(f"{k} {n}" for k, n in sorted(tally.scalars.items())))
+    print("scalars: " + ", ".join(f"{k} {n}" for k, n in sorted(tally.scalars.items())))
     print(f"store digest before {digest_before[:16]} after {digest_after[:16]}")
     figures = {
         "cases": tally.cases,
@@ -339,6 +340,10 @@ def run(stack: LocalStack, args: argparse.Namespace, seed: int, started: bool) -
         "unrefused": tally.problems["unrefused"],
         "store_changed": store_changed,
         "withheld": tally.withheld,
+        # NaN/inf or huge where a float goes (float_field, scalar_leaf:float): all refused
+        "non_finite_or_huge_floats": sum(
+            n for k, n in tally.scalars.items() if fuzzing.must_refuse(k.split("->")[0])
+        ),
         "ok": tally.outcomes["ok"],
         "bad_request": tally.outcomes["bad_request"],
         "not_found": tally.outcomes["not_found"],

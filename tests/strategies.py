@@ -8,12 +8,17 @@ non-finite, huge and wrong-typed values (`scalar_kind` tells which kind a value 
 from __future__ import annotations
 
 import math
-from typing import Any
+import types
+import typing
+from collections.abc import Iterator
+from typing import Annotated, Any, Literal, Union
 
 import numpy as np
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from lensdff.shared import messages as m
+from lensdff.shared.arrays import ArraySpec
+from pydantic import BaseModel
 
 names = st.text(st.characters(codec="utf-8", exclude_categories=("Cs",)), min_size=1, max_size=24)
 prompts = st.text(min_size=1, max_size=60)
@@ -44,6 +49,43 @@ def scalar_kind(value: Any) -> str:
     if isinstance(value, float) and not math.isfinite(value):
         return "non_finite"
     return "huge" if abs(value) >= HUGE_FLOAT_MIN else "number"
+
+
+# ---- where the float fields of a message are ------------------------------------------
+Path = tuple[str | int, ...]
+MAP_KEY = "k"  # the key a float map's value is put under
+
+
+def float_paths(model: type[BaseModel], prefix: Path = ()) -> Iterator[Path]:
+    """The path (field names, list index 0, map key `MAP_KEY`) of every float scalar under
+    `model`."""
+    for name, info in model.model_fields.items():
+        yield from _walk(info.annotation, (*prefix, name))
+
+
+def _walk(tp: Any, path: Path) -> Iterator[Path]:
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if tp is float:
+        yield path
+    elif origin is Annotated:
+        if not any(isinstance(meta, ArraySpec) for meta in tp.__metadata__):
+            yield from _walk(args[0], path)
+    elif origin in (Union, types.UnionType):
+        for arg in args:
+            yield from _walk(arg, path)
+    elif origin is list:
+        yield from _walk(args[0], (*path, 0))
+    elif origin is tuple:
+        for index, arg in enumerate(a for a in args if a is not Ellipsis):
+            yield from _walk(arg, (*path, index))
+    elif origin is dict:
+        yield from _walk(args[1], (*path, MAP_KEY))
+    elif isinstance(tp, type) and issubclass(tp, BaseModel):
+        yield from float_paths(tp, path)
+    else:  # str, int, bool, Literal, np.ndarray (arrays are not scalars), Any
+        assert tp in (str, int, bool, type(None), np.ndarray, Any) or origin is Literal, (
+            f"{'.'.join(map(str, path))}: the walker does not know {tp!r}"
+        )
 
 
 table_z = st.floats(-m.MAX_ABS_TABLE_Z_M, m.MAX_ABS_TABLE_Z_M)

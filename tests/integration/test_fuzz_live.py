@@ -4,9 +4,10 @@ Each case is a payload built with the wire codec from a generated message (tests
 strategies.py) and then, most of the time, damaged: truncated, bytes flipped, a wrong
 type tag, a valid frame of another message, a header leaf replaced by an adversarial
 value (wrong type, huge or negative numbers, NaN/inf, unicode, empty lists, deep nesting),
-an array table entry broken (dtype, shape, offset, length), NaN/inf array data, a numeric
+an array table entry broken (dtype, shape, offset, length), NaN/inf array data, a scalar
 leaf replaced by a hostile scalar (`strategies.hostile_scalars`: NaN/inf, huge, wrong
-type; NaN/inf or huge in a float field must be a `bad_request`), or an oversize payload.
+type), a float field of the request type set to NaN/inf or a huge value (both: NaN/inf
+or huge where a float goes must be a `bad_request`), or an oversize payload.
 Every answer must be a valid reply or a typed `bad_request`/`not_found`, within the
 timeout; afterwards every service still runs (same pid) and answers health.
 
@@ -21,8 +22,9 @@ validation runs: each of these verbs must get some `ok` replies, and every ok re
 undamaged request must fit the request (`check_reply`).
 
 LENSDFF_FUZZ_CASES sets the total number of cases, split evenly over the verbs and then
-over the seeds (default 210: 10 per verb, 4 per seed, 276 cases); `benchmarks/fuzz.py`
-runs >= 2000. LENSDFF_FUZZ_REPORT names a JSON file for the outcome counts and seeds.
+over the seeds (default 210: 10 per verb, 4, 3 and 3 per seed, 240 cases);
+`benchmarks/fuzz.py` runs >= 2000. LENSDFF_FUZZ_REPORT names a JSON file for the
+outcome counts and seeds.
 
 Seeds: each verb runs its cases once per seed, `FIXED_SEEDS` (the same cases every run)
 and one seed drawn at random for this run. A failure names its seed in the assertion
@@ -60,9 +62,12 @@ from lensdff.shared.keys import SERVICES
 from lensdff.shared.verbs import VerbContract, contracts
 from strategies import (
     MESSAGES,
+    float_paths,
     grasps,
     hostile_scalars,
+    huge_floats,
     names,
+    non_finite_floats,
     observations,
     primitives,
     prompts,
@@ -105,7 +110,13 @@ def fuzz_seeds(text: str | None = os.environ.get("LENSDFF_FUZZ_SEED")) -> tuple[
 
 SEEDS = fuzz_seeds()
 CASES_PER_VERB = max(1, math.ceil(CONFIG.total_cases / len(VERBS)))
-CASES_PER_SEED = max(1, math.ceil(CASES_PER_VERB / len(SEEDS)))
+
+
+def cases_of_seed(index: int) -> int:
+    """The verb's cases split over the seeds (10 over 3: 4, 3, 3), at least 1 each."""
+    share, extra = divmod(CASES_PER_VERB, len(SEEDS))
+    return max(1, share + (index < extra))
+
 
 # Valid requests must stay cheap enough to answer within the timeout: small renders,
 # few grasps, short ping delays. Damaged ones come from the same messages.
@@ -210,6 +221,41 @@ def leaves(value: Any, path: tuple[Any, ...] = ()) -> Iterator[tuple[Any, ...]]:
             yield from leaves(item, (*path, index))
 
 
+def _leaf_type(leaf: Any) -> str | None:
+    """'float', 'int' or 'null' for a scalar JSON leaf a number could stand in; else None."""
+    if leaf is None:
+        return "null"
+    if isinstance(leaf, bool) or not isinstance(leaf, (int, float)):
+        return None
+    return "float" if isinstance(leaf, float) else "int"
+
+
+def fits(body: Any, path: tuple[Any, ...]) -> bool:
+    """Whether `put` can place a value at `path`: each step but the last is there."""
+    for step in path[:-1]:
+        if isinstance(step, int):
+            if not isinstance(body, list) or len(body) <= step:
+                return False
+        elif not isinstance(body, dict) or body.get(step) is None:
+            return False
+        body = body[step]
+    return (
+        isinstance(body, list) and len(body) > path[-1]
+        if isinstance(path[-1], int)
+        else (isinstance(body, dict))
+    )
+
+
+def put(body: Any, path: tuple[Any, ...], value: Any) -> Any:
+    """A copy of `body` with `value` at `path` (the last key added if missing)."""
+    if not path:
+        return value
+    head, rest = path[0], path[1:]
+    if isinstance(body, dict):
+        return {**body, head: put(body.get(head), rest, value)}
+    return [put(item, rest, value) if i == head else item for i, item in enumerate(body)]
+
+
 def value_at(value: Any, path: tuple[Any, ...]) -> Any:
     for step in path:
         value = value[step]
@@ -236,6 +282,7 @@ MUTATIONS = (
     "nan_data",
     "plain_json_leaf",
     "scalar_leaf",
+    "float_field",
     "random_bytes",
     "oversize",
 )
@@ -636,22 +683,34 @@ def damage(
             )
         return mutation, json.dumps(body).encode()
     if mutation == "scalar_leaf":
-        # A number of the body (a float, an int) replaced by a hostile scalar; in a frame,
-        # or as plain JSON when the message has no arrays. The outcome name carries the
-        # kind, and "float" when the leaf was a float (then NaN/inf, huge: bad_request).
-        numbers = [
-            path
-            for path in leaves(header["body"])
-            if isinstance(leaf := value_at(header["body"], path), (int, float))
-            and not isinstance(leaf, bool)
-            and "$array" not in path
-        ]
-        if numbers:
-            path = draw(st.sampled_from(numbers))
-            leaf_type = "float" if isinstance(value_at(header["body"], path), float) else "int"
+        # A scalar of the body (a float, an int, or a null: an optional field left out)
+        # replaced by a hostile scalar, a float leaf one time in two when there is one; in
+        # a frame, or as plain JSON when the message has no arrays. The mutation name
+        # carries the leaf's type and the value's kind (`scalar_kind`): NaN/inf or huge
+        # where a float was must be a bad_request.
+        body_leaves = [path for path in leaves(header["body"]) if "$array" not in path]
+        kinds = {path: _leaf_type(value_at(header["body"], path)) for path in body_leaves}
+        scalars = [path for path, kind in kinds.items() if kind is not None]
+        floats = [path for path in scalars if kinds[path] == "float"]
+        if scalars:
+            path = draw(st.sampled_from(floats if floats and draw(st.booleans()) else scalars))
+            leaf_type = kinds[path]
             value = draw(hostile_scalars)
             body = replaced(header["body"], path, value)
             name = f"{mutation}:{leaf_type}:{scalar_kind(value)}"
+            if not header["arrays"] and draw(st.booleans()):
+                return name, json.dumps(body).encode()
+            return name, join_frame({**header, "body": body}, data)
+    if mutation == "float_field":
+        # A float field of the request type (`float_paths`, from the message classes; an
+        # optional one left out or null is put in) set to NaN/inf or a huge value, where
+        # the body has room for it (its list non-empty, its part present): a bad_request.
+        paths = [path for path in float_paths(verb.request) if fits(header["body"], path)]
+        if paths:
+            path = draw(st.sampled_from(paths))
+            value = draw(non_finite_floats | huge_floats)
+            body = put(header["body"], path, value)
+            name = f"{mutation}:{scalar_kind(value)}"
             if not header["arrays"] and draw(st.booleans()):
                 return name, json.dumps(body).encode()
             return name, join_frame({**header, "body": body}, data)
@@ -805,9 +864,12 @@ def must_refuse(mutation: str) -> bool:
     """Whether a case's payload can only be a `bad_request`: over the size limit, or NaN,
     inf or a huge number in a float field."""
     mutation = mutation.removeprefix("near:")
-    return mutation == "oversize" or mutation in (
+    return mutation in (
+        "oversize",
         "scalar_leaf:float:non_finite",
         "scalar_leaf:float:huge",
+        "float_field:non_finite",
+        "float_field:huge",
     )
 
 
@@ -819,13 +881,6 @@ def test_every_verb_answers_hostile_payloads_typed(
     name = f"{service}/{verb.name}"
     near = NEAR_VALID[name](live) if name in NEAR_VALID else None
 
-    @settings(
-        max_examples=CASES_PER_SEED,
-        deadline=None,
-        database=None,
-        suppress_health_check=list(HealthCheck),
-    )
-    @given(case=payloads(service, verb, near))
     def fuzz(case: tuple[str, bytes, m.Message]) -> None:
         mutation, payload, request = case
         outcome, elapsed, reply = send(fuzz_client, service, verb.name, payload)
@@ -837,10 +892,16 @@ def test_every_verb_answers_hostile_payloads_typed(
         if reply is not None and mutation.removeprefix("near:") == "valid":
             check_reply(request, reply)
 
-    for seed in SEEDS:
+    for index, seed in enumerate(SEEDS):
         replay = f"{name}, seed={seed} (replay: LENSDFF_FUZZ_SEED={seed})"
+        run = settings(
+            max_examples=cases_of_seed(index),
+            deadline=None,
+            database=None,
+            suppress_health_check=list(HealthCheck),
+        )(hypothesis_seed(seed)(given(case=payloads(service, verb, near))(fuzz)))
         try:
-            hypothesis_seed(seed)(fuzz)()
+            run()
         except Exception as error:
             raise AssertionError(f"{replay}: {type(error).__name__}: {error}") from error
         alive = fuzz_stack.processes[service].alive()

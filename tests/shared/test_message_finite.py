@@ -1,19 +1,18 @@
 """Every float of every message is finite, and physical quantities have ranges.
 
 The float fields are found by walking the message classes' annotations (nested parts,
-lists, tuples, maps, optionals), so a float field added later is covered without
-touching this file. NaN, +inf and -inf in each one must be a `bad_request` whose
-message and details name the field, through the wire codec as a service decodes it.
+lists, tuples, maps, optionals: `strategies.float_paths`), so a float field added later
+is covered without touching this file. NaN, +inf and -inf in each one must be a
+`bad_request` whose message and details name the field, through the wire codec as a
+service decodes it.
 """
 
 from __future__ import annotations
 
 import json
-import math
-import types
 import typing
 from collections.abc import Iterator
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any
 
 import numpy as np
 import pytest
@@ -23,44 +22,7 @@ from lensdff.shared import codec
 from lensdff.shared import messages as m
 from lensdff.shared.arrays import ArraySpec
 from lensdff.shared.errors import BadRequestError
-from pydantic import BaseModel
-from strategies import MESSAGES
-
-Path = tuple[str | int, ...]
-MAP_KEY = "k"  # the key a float map's value is put under
-NON_FINITE = (math.nan, math.inf, -math.inf)
-
-
-def float_paths(model: type[BaseModel], prefix: Path = ()) -> Iterator[Path]:
-    """The path (field names, list index 0, map key `MAP_KEY`) of every float scalar under
-    `model`."""
-    for name, info in model.model_fields.items():
-        yield from _walk(info.annotation, (*prefix, name))
-
-
-def _walk(tp: Any, path: Path) -> Iterator[Path]:
-    origin, args = typing.get_origin(tp), typing.get_args(tp)
-    if tp is float:
-        yield path
-    elif origin is Annotated:
-        if not any(isinstance(meta, ArraySpec) for meta in tp.__metadata__):
-            yield from _walk(args[0], path)
-    elif origin in (Union, types.UnionType):
-        for arg in args:
-            yield from _walk(arg, path)
-    elif origin is list:
-        yield from _walk(args[0], (*path, 0))
-    elif origin is tuple:
-        for index, arg in enumerate(a for a in args if a is not Ellipsis):
-            yield from _walk(arg, (*path, index))
-    elif origin is dict:
-        yield from _walk(args[1], (*path, MAP_KEY))
-    elif isinstance(tp, type) and issubclass(tp, BaseModel):
-        yield from float_paths(tp, path)
-    else:  # str, int, bool, Literal, np.ndarray (array fields are checked below), Any
-        assert tp in (str, int, bool, type(None), np.ndarray, Any) or origin is Literal, (
-            f"{'.'.join(map(str, path))}: the walker does not know {tp!r}"
-        )
+from strategies import HUGE_FLOAT_MIN, MESSAGES, NON_FINITE, Path, float_paths
 
 
 def nested(path: Path, value: Any) -> Any:
@@ -120,6 +82,21 @@ def test_non_finite_float_is_bad_request_naming_the_field(
     assert raised.value.code == "bad_request"
     # The field is named in the message itself unless the message lists 5 errors first.
     assert dotted(path) in raised.value.message or len(errors) > 5
+
+
+@pytest.mark.parametrize(
+    ("message_type", "path"), CASES, ids=[f"{t.__name__}.{dotted(p)}" for t, p in CASES]
+)
+def test_every_float_field_has_a_range_that_refuses_huge_values(
+    message_type: type[m.Message], path: Path
+) -> None:
+    """No float field is unbounded: 1e13 and -1e308 are out of every range (the fuzz
+    generators' `huge_floats` rely on it)."""
+    assert HUGE_FLOAT_MIN <= 1e13
+    for value in (1e13, -1e308):
+        with pytest.raises(BadRequestError) as raised:
+            codec.decode(json.dumps(nested(path, value)).encode(), message_type)
+        assert any(e["field"] == dotted(path) for e in raised.value.details["errors"]), value
 
 
 @pytest.mark.parametrize("message_type", list(MESSAGES), ids=lambda t: t.__name__)
