@@ -280,6 +280,7 @@ MUTATIONS = (
     "body_leaf",
     "array_entry",
     "nan_data",
+    "huge_data",
     "plain_json_leaf",
     "scalar_leaf",
     "float_field",
@@ -673,6 +674,25 @@ def damage(
                 damaged = bytearray(data)
                 at = entry["offset"] + draw(st.integers(0, count - 1)) * dtype.itemsize
                 damaged[at : at + dtype.itemsize] = np.array(poison, dtype).tobytes()
+                return mutation, join_frame(header, bytes(damaged))
+    if mutation == "huge_data" and header["arrays"]:
+        # Finite but huge float array data (the dtype's largest values), in one element or
+        # the whole array: allowed on the wire, so the code behind validation must cope.
+        floats = [a for a in header["arrays"] if a["dtype"] in ("<f2", "<f4", "<f8")]
+        if floats:
+            entry = draw(st.sampled_from(floats))
+            dtype = np.dtype(entry["dtype"])
+            largest = float(np.finfo(dtype).max)
+            value = draw(st.sampled_from([largest, -largest, largest / 3, 1e4]))
+            count = entry["nbytes"] // dtype.itemsize
+            if count:
+                damaged = bytearray(data)
+                if draw(st.booleans()):
+                    start, stop = entry["offset"], entry["offset"] + entry["nbytes"]
+                    damaged[start:stop] = np.full(count, value, dtype).tobytes()
+                else:
+                    at = entry["offset"] + draw(st.integers(0, count - 1)) * dtype.itemsize
+                    damaged[at : at + dtype.itemsize] = np.array(value, dtype).tobytes()
                 return mutation, join_frame(header, bytes(damaged))
     if mutation == "plain_json_leaf":
         body = header["body"]  # arrays, if any, stay {"$array": i}: invalid as plain JSON
