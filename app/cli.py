@@ -56,7 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
         sub.add_argument("--run-dir", type=Path, default=None, help="default ~/.lensdff/stack")
 
     health_parser = commands.add_parser(
-        "health", parents=[runtime], help="each service's health and round-trip time"
+        "health",
+        parents=[runtime],
+        help="every instance of each service: health, queue depth, uptime, round trip",
     )
     add_health_arguments(health_parser)
 

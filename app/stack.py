@@ -3,6 +3,10 @@
 `lensdff stack up` / `stack down` use it, and so does the integration-test fixture, so
 the tests run exactly what a user runs. Each process logs to `<run_dir>/<name>.log`; the
 state file `<run_dir>/stack.json` lets a later command find and stop them.
+
+A service may run as several instances (`instances={"evaluator": 2}`), which share its
+requests (`lensdff.shared.client`): the first is named after the service, the others
+`<service>-2`, `<service>-3`, ..., each a process with its own log and record.
 """
 
 from __future__ import annotations
@@ -61,10 +65,23 @@ def port_in_use(port: int) -> bool:
     return False
 
 
+def service_of(name: str) -> str:
+    """The service a process of the stack runs: "evaluator-2" -> "evaluator"."""
+    service, _, number = name.rpartition("-")
+    return service if service in SERVICES and number.isdigit() else name
+
+
+def instance_names(service: str, count: int) -> list[str]:
+    """The process names of `count` instances of `service`."""
+    if count < 1:
+        raise ValueError(f"a stack runs at least one instance of {service}, not {count}")
+    return [service] + [f"{service}-{number}" for number in range(2, count + 1)]
+
+
 def _command(name: str, endpoint: str) -> list[str]:
     if name == ROUTER:
         return [sys.executable, "-m", "lensdff.app.router", "--listen", endpoint]
-    return [sys.executable, "-m", f"lensdff.{name}.service"]
+    return [sys.executable, "-m", f"lensdff.{service_of(name)}.service"]
 
 
 @dataclass
@@ -92,11 +109,30 @@ class LocalStack:
     prefix: str = DEFAULT_PREFIX
     services: tuple[str, ...] = SERVICES
     env: dict[str, str] = field(default_factory=dict)  # extra environment for the services
+    # Instances of a service beyond one (service -> count); each is a process of its own.
+    instances: dict[str, int] = field(default_factory=dict)
     processes: dict[str, StackProcess] = field(default_factory=dict)
     # Popen handles exist only in the process that started the children (they reap them).
     _popens: dict[str, subprocess.Popen[bytes]] = field(
         init=False, default_factory=dict, repr=False
     )
+
+    def __post_init__(self) -> None:
+        for service, count in self.instances.items():
+            if service not in self.services:
+                raise ValueError(
+                    f"instances of {service!r}, which this stack does not run "
+                    f"({', '.join(self.services)})"
+                )
+            instance_names(service, count)  # a count below one: ValueError
+
+    def service_names(self) -> list[str]:
+        """Every service process's name, in start order (a service's instances together)."""
+        return [
+            name
+            for service in self.services
+            for name in instance_names(service, self.instances.get(service, 1))
+        ]
 
     @property
     def endpoint(self) -> str:
@@ -136,8 +172,8 @@ class LocalStack:
             )
         self.start(ROUTER)
         self._wait_port(timeout_s=15.0)
-        for service in self.services:
-            self.start(service)
+        for name in self.service_names():
+            self.start(name)
         return self.wait_healthy(timeout_s)
 
     def start(self, name: str) -> StackProcess:
@@ -183,29 +219,46 @@ class LocalStack:
     def wait_healthy(
         self, timeout_s: float = 120.0, services: Iterable[str] | None = None
     ) -> dict[str, Health]:
-        wanted = list(services or self.services)
+        """Wait until each process of `services` answers health (a service's name: every
+        instance of it; a process name such as "evaluator-2": that one); their replies by
+        process name. Every instance is asked at once (`Client.health_all`) and known by
+        its pid, so each must answer itself, not another instance of its service."""
+        wanted = self._processes_of(services)
         healthy: dict[str, Health] = {}
         deadline = time.monotonic() + timeout_s
         with self.connect() as client:
             while len(healthy) < len(wanted):
                 self._check_exited(name for name in wanted if name not in healthy)
-                for service in wanted:
-                    if service in healthy:
-                        continue
+                waiting = [name for name in wanted if name not in healthy]
+                for service in dict.fromkeys(service_of(name) for name in waiting):
                     try:
-                        reply = client.request(service, "health", timeout_s=2.0)
-                        assert isinstance(reply, Health)
-                        healthy[service] = reply
+                        replies = client.health_all(service, timeout_s=2.0)
                     except LensdffError:
-                        pass
+                        continue
+                    by_pid = {reply.pid: reply for reply, _rtt_s in replies}
+                    for name in waiting:
+                        process = self.processes.get(name)
+                        reply = by_pid.get(process.pid) if process is not None else None
+                        if service_of(name) == service and reply is not None:
+                            healthy[name] = reply
                 if len(healthy) < len(wanted):
                     if time.monotonic() > deadline:
-                        missing = [s for s in wanted if s not in healthy]
+                        missing = [name for name in wanted if name not in healthy]
                         raise UnavailableError(
                             f"not healthy within {timeout_s:g} s: {', '.join(missing)}"
                         )
                     time.sleep(0.1)
         return healthy
+
+    def _processes_of(self, services: Iterable[str] | None) -> list[str]:
+        """Process names of `services` (a service's name: each instance of it)."""
+        if services is None:
+            return self.service_names()
+        names: list[str] = []
+        for item in services:
+            instances = [name for name in self.service_names() if service_of(name) == item]
+            names.extend(instances if item in SERVICES and instances else [item])
+        return list(dict.fromkeys(names))
 
     # ---- stop ---------------------------------------------------------------------
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
@@ -260,6 +313,7 @@ class LocalStack:
             "port": self.port,
             "prefix": self.prefix,
             "services": list(self.services),
+            "instances": self.instances,
             "env": self.env,
             "processes": {name: asdict(p) for name, p in self.processes.items()},
         }
@@ -280,6 +334,7 @@ class LocalStack:
             prefix=state["prefix"],
             services=tuple(state["services"]),
             env=state.get("env", {}),
+            instances=state.get("instances", {}),
             processes={name: StackProcess(**fields) for name, fields in state["processes"].items()},
         )
 

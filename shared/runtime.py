@@ -1,7 +1,10 @@
 """The service runtime every LensDFF service is built on.
 
-A `Service` opens a Zenoh session (retrying until the router is up), declares one
-queryable per verb at `<prefix>/<service>/<verb>` and a liveliness token, and answers:
+A `Service` opens a Zenoh session (retrying until the router is up), declares two
+queryables per verb, at `<prefix>/<service>/<verb>` and at its instance key
+`<prefix>/<service>/instance/<instance_id>/<verb>` (where clients that share load among
+instances address it, `lensdff.shared.client`), and a liveliness token
+`<prefix>/alive/<service>/<instance_id>`, and answers:
 
 * Zenoh's callback thread only admits a query: it checks the attachment (`RequestMeta`)
   and the payload's size against the verb's limit (an oversize request is a
@@ -169,12 +172,18 @@ class Service:
         declared: list[Any] = []
         try:
             for verb, (verb_contract, handler) in self._handlers.items():
-                key = self.keys.verb(self.name, verb)
-                declared.append(
-                    session.declare_queryable(
-                        key, self._admitter(key, verb_contract, handler), complete=True
+                # The verb's key (any instance: HTTP, bare gets, read verbs) and this
+                # instance's own, where the client sends the work it shares out; each
+                # reply carries the key its query was sent to.
+                for key in (
+                    self.keys.verb(self.name, verb),
+                    self.keys.instance_verb(self.name, self.instance_id, verb),
+                ):
+                    declared.append(
+                        session.declare_queryable(
+                            key, self._admitter(key, verb_contract, handler), complete=True
+                        )
                     )
-                )
             declared.append(
                 session.liveliness().declare_token(
                     self.keys.liveliness(self.name, self.instance_id)

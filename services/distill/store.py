@@ -15,7 +15,12 @@ Layout (`<data_dir>/demos.sqlite3`, schema version `SCHEMA_VERSION`):
 Atomicity: `add` writes the index row and every array in one transaction (BEGIN
 IMMEDIATE ... COMMIT), so a crash or SIGKILL during `add` leaves the store as it was; with
 `synchronous=FULL` a committed demo survives power loss too. Many processes may open the
-same store: writers queue on SQLite's lock (`busy_timeout_s`).
+same store (distill instances on one host sharing its data directory): writers queue on
+SQLite's lock (every write is BEGIN IMMEDIATE, waiting up to `busy_timeout_s`), readers
+never wait for them (WAL), and a demo is read in one read transaction, so a demo another
+process deletes meanwhile is read whole or not at all. WAL needs the processes on one
+host: its shared-memory index does not work across a network file system, so a store
+is never shared over NFS (docs/deployment.md, "One demo store for a lab").
 
 Errors: malformed records, ids, import files, or a record of another vision-language
 backend -> BadRequestError; an unknown id -> NotFoundError; a store that cannot be written
@@ -28,13 +33,15 @@ self-contained file); `import_` validates every row and array before writing any
 
 Tuned thresholds: `<data_dir>/tau.json` (`TAU_FILE`), a JSON object of backend -> Eq. 2
 tau (`lensdff tune tau` sets one through distill's `tau` verb), written like the export
-files: a temporary file next to it, synced, renamed into place. `TauTable` reads it for
-the service, again whenever the file changes.
+files: a temporary file next to it, synced, renamed into place, under an exclusive lock
+(flock) on the data directory, so writers in several processes take turns and none loses
+another's backend. `TauTable` reads it for the service, again whenever the file changes.
 """
 
 from __future__ import annotations
 
 import builtins
+import fcntl
 import json
 import logging
 import math
@@ -580,6 +587,16 @@ class DemoStore:
             except sqlite3.OperationalError as error:
                 raise UnavailableError(f"cannot write demo store {self.path}: {error}") from None
 
+    @contextmanager
+    def _snapshot(self) -> Iterator[None]:
+        """One read transaction (held `_lock`): the statements inside see one state of
+        the store, whatever other processes commit meanwhile."""
+        self._conn.execute("BEGIN")
+        try:
+            yield
+        finally:
+            self._conn.execute("COMMIT")
+
     def _exists(self, demo_id: str) -> bool:
         row = self._conn.execute("SELECT 1 FROM demos WHERE demo_id = ?", (demo_id,)).fetchone()
         return row is not None
@@ -684,7 +701,7 @@ class DemoStore:
         as the service must before aligning it with the current backend's features.
         """
         validate_demo_id(demo_id)
-        with self._lock:
+        with self._lock, self._snapshot():
             records = self._read(self._conn, [demo_id])
         if not records:
             raise NotFoundError(f"no demo {demo_id!r} in the store")
@@ -781,7 +798,7 @@ class DemoStore:
         so `path` is either the old file or the complete new one.
         """
         path = Path(path)
-        with self._lock:
+        with self._lock, self._snapshot():
             if ids is None:
                 wanted = [r[0] for r in self._conn.execute("SELECT demo_id FROM demos")]
             else:
@@ -925,11 +942,31 @@ def read_tau_file(path: Path) -> dict[str, float]:
     return tuned
 
 
+@contextmanager
+def _directory_lock(directory: Path) -> Iterator[None]:
+    """An exclusive flock on `directory` itself (no lock file beside the data): writers
+    of a file in it, in any process on this host, take turns. Closing releases it."""
+    handle = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(handle)
+
+
 def write_tau_file(path: Path, backend: str, tau: float) -> None:
-    """Set one backend's tau, atomically: `path` is either the old file or the new one."""
+    """Set one backend's tau, atomically: `path` is either the old file or the new one.
+
+    Read, changed and replaced under `_directory_lock`, so two processes setting tau at
+    once (distill instances sharing a data directory) both keep their backend's value."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with _directory_lock(path.parent):
+        _replace_tau_file(path, backend, tau)
+
+
+def _replace_tau_file(path: Path, backend: str, tau: float) -> None:
     tuned = read_tau_file(path)
     tuned[backend] = float(tau)
-    path.parent.mkdir(parents=True, exist_ok=True)
     handle, temp_name = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
         os.fchmod(handle, 0o644)  # as a plain write would leave it, not mkstemp's 0600
@@ -957,7 +994,7 @@ class TauTable:
 
     def __init__(self, data_dir: Path | str) -> None:
         self.path = Path(data_dir) / TAU_FILE
-        self._cache: tuple[float, dict[str, float]] | None = None
+        self._cache: tuple[tuple[int, ...], dict[str, float]] | None = None
         self._lock = threading.Lock()  # one writer of tau.json at a time
 
     def read(self) -> dict[str, float]:
@@ -972,12 +1009,20 @@ class TauTable:
 
     def lookup(self, backend: str) -> float | None:
         """The tuned tau of `backend` (its own name first, then its `tau_key`), else None."""
+        # The file's identity and times: a write by another process replaces the file
+        # (a new inode), within the same clock tick too.
         try:
-            mtime = self.path.stat().st_mtime
+            stat = self.path.stat()
+            version: tuple[int, ...] = (
+                stat.st_ino,
+                stat.st_size,
+                stat.st_mtime_ns,
+                stat.st_ctime_ns,
+            )
         except FileNotFoundError:
-            mtime = -1.0
-        if self._cache is None or self._cache[0] != mtime:
-            self._cache = (mtime, read_tau_file(self.path))
+            version = ()
+        if self._cache is None or self._cache[0] != version:
+            self._cache = (version, read_tau_file(self.path))
         tuned = self._cache[1]
         for key in (backend, tau_key(backend)):
             if key in tuned:
