@@ -53,6 +53,12 @@ services:
       LENSDFF_ZENOH_CONFIG: /certs/planner/client.json5
     volumes:
       - ./docker/zenoh/certs/planner:/certs/planner:ro
+  planner-gpu:
+    environment:
+      <<: *tls-environment
+      LENSDFF_ZENOH_CONFIG: /certs/planner/client.json5
+    volumes:
+      - ./docker/zenoh/certs/planner:/certs/planner:ro
   evaluator:
     environment:
       <<: *tls-environment

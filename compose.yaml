@@ -4,7 +4,8 @@
 # tests/deploy/ checks this file and runs its environment without Docker.
 #
 #   docker compose up -d                                    # CPU stack
-#   docker compose --profile gpu up -d --scale perception=0 # perception on the GPU instead
+#   docker compose --profile gpu up -d --scale perception=0 --scale planner=0
+#                                    # perception and the planner on the GPU instead
 #   docker compose -f compose.yaml -f compose.tls.yaml up -d  # mutual TLS + access control
 #
 # Secure by default: both ports are published on the host's loopback only, and the
@@ -117,6 +118,35 @@ services:
     build:
       <<: *build
       target: planner
+    healthcheck:
+      test: ["CMD", "lensdff-health", "planner", "--timeout-s", "3"]
+      interval: 15s
+      timeout: 10s
+      retries: 3
+      start_period: 60s
+
+  # The gpu profile's planner: the optimisation on the GPU (LENSDFF_PLANNER_DEVICE), the
+  # same CUDA build of torch as perception-gpu's.
+  planner-gpu:
+    <<: *service
+    profiles: [gpu]
+    image: lensdff-planner:cuda
+    environment:
+      <<: *environment
+      LENSDFF_PLANNER_DEVICE: cuda  # the planner's torch device
+    build:
+      <<: *build
+      target: planner
+      args:
+        TORCH_VARIANT: cuda
+        TORCH_INDEX_URL: ${TORCH_CUDA_INDEX_URL:-}
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: 1
+              capabilities: [gpu]
     healthcheck:
       test: ["CMD", "lensdff-health", "planner", "--timeout-s", "3"]
       interval: 15s

@@ -98,7 +98,7 @@ class PlannerSettings(Settings):
     # Empty: every initial grasp runs all `iterations` (the paper's loop).
     # Chosen by measurement: docs/experiments/2026-12-24-successive-halving.md.
     halving_rungs: IterationList = Field(
-        (10, 20, 40), description="iterations after which the batch is cut (empty: never)"
+        (10, 30, 60), description="iterations after which the batch is cut (empty: never)"
     )
     halving_keep: float = Field(0.5, gt=0, le=1, description="share of the batch a cut keeps")
     survivors_per_grasp: int = Field(2, ge=1, description="initial grasps left per grasp asked")

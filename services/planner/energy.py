@@ -97,11 +97,21 @@ def nearest_scene_points(
     a point with none that near gets a stand-in 1.7 m away, out of E_coll's reach."""
     flat = hand_world.detach().transpose(1, 2).reshape(-1, 3)
     # Only neighbours that can come within the margin before the next search matter; the
-    # bounded search skips the rest (found = index < S). The tree is on the host.
-    _, nearest = scene_tree.query(
-        flat.cpu().numpy(), k=1, distance_upper_bound=search_radius_m, workers=workers
-    )
-    index = torch.from_numpy(np.asarray(nearest)).to(flat.device)
+    # bounded search skips the rest (found = index < S). A point outside the scene's
+    # bounding box grown by the radius has none: only the others are searched (the same
+    # result, most hand points are far from the other objects). The tree is on the host.
+    low = scene_points.min(dim=0).values - search_radius_m
+    high = scene_points.max(dim=0).values + search_radius_m
+    candidates = torch.nonzero(((flat >= low) & (flat <= high)).all(dim=1))[:, 0]
+    index = torch.full((len(flat),), len(scene_points), dtype=torch.int64, device=flat.device)
+    if len(candidates):
+        _, nearest = scene_tree.query(
+            flat[candidates].cpu().numpy(),
+            k=1,
+            distance_upper_bound=search_radius_m,
+            workers=workers,
+        )
+        index[candidates] = torch.from_numpy(np.asarray(nearest, dtype=np.int64)).to(flat.device)
     found = (index < len(scene_points))[:, None]
     far = flat + 1.0
     near = scene_points[index.clamp(max=len(scene_points) - 1)]

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -267,6 +268,11 @@ def prepare(
     return objective, state
 
 
+# observer(iteration, objective, state), called before each iteration of the loop and
+# once after the last.
+Observer = Callable[[int, Objective, LoopState], None]
+
+
 def palm_pose(state: LoopState, translation_scale_m: float) -> torch.Tensor:
     """-> T_world_palm (B, 4, 4) of the state's rotation and translation."""
     rotation = matrix_from_rotation_6d(state.rotation_6d)
@@ -380,11 +386,14 @@ def optimize(
     scene_points: np.ndarray | None = None,
     initial: SampledGrasps | None = None,
     survivors: int | None = None,
+    observer: Observer | None = None,
 ) -> list[PlannedGrasp]:
     """Optimise `config.n_init` normal-based initial grasps on the test field toward the
     demo grasp's features; returns the grasps that ran to the end ranked by final
     energy, lowest first: all of them, or with `survivors` set, what successive halving
-    (`config.halving_rungs`) left, never fewer than `survivors`.
+    (`config.halving_rungs`) left, never fewer than `survivors`. observer: called with
+    (iteration, objective, state) before each iteration and once after the last
+    (iteration = config.iterations), for measurements (benchmarks/halving.py).
 
     demo_field, test_field: `FeatureField`s of the same feature dimension (rank-one form for
     the scalar path); table_z: world z of the table top (world z up) for the sampler's check
@@ -403,7 +412,7 @@ def optimize(
     objective, state = prepare(
         demo_field, demo_grasp, test_field, primitive, initial, config, table_z, scene_points
     )
-    return _run(objective, state, demo_grasp.demo_id, survivors)
+    return _run(objective, state, demo_grasp.demo_id, survivors, observer)
 
 
 def _adam(parameters: list[torch.Tensor], lr: float) -> torch.optim.Adam:
@@ -416,18 +425,22 @@ def cut_survivors(objective: Objective, state: LoopState, survivors: int) -> tor
     """(n,) int64 batch indices of the grasps a halving cut keeps, in batch order: the
     first `max(survivors, ceil(halving_keep * B))` in the results' order (approach rule,
     then energy, at the current parameters); None when that is the whole batch."""
-    config = objective.config
     size = len(state.command)
-    keep = max(survivors, math.ceil(config.halving_keep * size))
+    keep = max(survivors, math.ceil(objective.config.halving_keep * size))
     if keep >= size:
         return None
+    order = torch.argsort(cut_key(objective, state), stable=True)
+    return torch.sort(order[:keep]).values
+
+
+def cut_key(objective: Objective, state: LoopState) -> torch.Tensor:
+    """(B,) float64, what a halving cut orders the batch by, lowest first: the energy at
+    the current parameters, the grasps whose approach rises past `max_approach_rise`
+    after all others (`ranking.approach_ranked`)."""
     with torch.no_grad():
         energy = energy_terms(objective, state, refresh=False)["energy"].double()
         rise = matrix_from_rotation_6d(state.rotation_6d)[:, 2, 0]
-        # Rising grasps rank last (`ranking.approach_ranked`): push them past every other.
-        key = energy + torch.where(rise > config.max_approach_rise, 1e12, 0.0).double()
-        order = torch.argsort(key, stable=True)
-    return torch.sort(order[:keep]).values
+        return energy + torch.where(rise > objective.config.max_approach_rise, 1e12, 0.0).double()
 
 
 def select(
@@ -458,7 +471,11 @@ def select(
 
 
 def _run(
-    objective: Objective, state: LoopState, demo_id: str | None, survivors: int | None
+    objective: Objective,
+    state: LoopState,
+    demo_id: str | None,
+    survivors: int | None,
+    observer: Observer | None = None,
 ) -> list[PlannedGrasp]:
     config = objective.config
     optimiser = _adam(state.parameters(), config.lr)
@@ -467,6 +484,8 @@ def _run(
     for iteration in range(config.iterations):
         # The request's deadline (the caller's timeout): a typed timeout frees the worker.
         check_deadline("optimising grasps")
+        if observer is not None:
+            observer(iteration, objective, state)
         if iteration in rungs:
             assert survivors is not None
             keep = cut_survivors(objective, state, survivors)
@@ -478,6 +497,8 @@ def _run(
         optimiser.step()
         with torch.no_grad():  # the projection onto the command's range
             state.command.clamp_(0.0, 1.0)
+    if observer is not None:
+        observer(config.iterations, objective, state)
     with torch.no_grad():
         final = energy_terms(objective, state, refresh=True)
         joints = joints_from_command(objective.primitive, state.command)

@@ -504,18 +504,22 @@ def test_the_demo_store_is_on_a_named_volume(
     assert any(f"mkdir -p {home}" in run and f"chown lensdff:lensdff {home}" in run for run in base)
 
 
-def test_the_gpu_profile_runs_cuda_perception_on_a_gpu(compose: dict[str, Any]) -> None:
-    gpu = [s for s in compose["services"].values() if GPU_PROFILE in s.get("profiles", [])]
-    assert len(gpu) == 1
-    service = gpu[0]
-    assert service["build"]["target"] == "perception"
-    assert service["build"]["args"]["TORCH_VARIANT"] == "cuda"
-    assert service["environment"]["LENSDFF_DEVICE"] == "cuda"
-    assert service["environment"]["LENSDFF_ZENOH_CONNECT"] == ROUTER_ENDPOINT
-    assert compose["services"]["perception"]["build"]["args"]["TORCH_VARIANT"] == "cpu"
-    devices = service["deploy"]["resources"]["reservations"]["devices"]
-    assert any(d["driver"] == "nvidia" and "gpu" in d["capabilities"] for d in devices)
-    assert service["image"] != compose["services"]["perception"]["image"]
+def test_the_gpu_profile_runs_cuda_perception_and_planner_on_a_gpu(compose: dict[str, Any]) -> None:
+    gpu = {
+        name: s for name, s in compose["services"].items() if GPU_PROFILE in s.get("profiles", [])
+    }
+    assert set(gpu) == {"perception-gpu", "planner-gpu"}
+    devices_of = {"perception": "LENSDFF_DEVICE", "planner": "LENSDFF_PLANNER_DEVICE"}
+    for name, service in gpu.items():
+        target = name.removesuffix("-gpu")
+        assert service["build"]["target"] == target
+        assert service["build"]["args"]["TORCH_VARIANT"] == "cuda"
+        assert service["environment"][devices_of[target]] == "cuda"
+        assert service["environment"]["LENSDFF_ZENOH_CONNECT"] == ROUTER_ENDPOINT
+        assert compose["services"][target]["build"]["args"]["TORCH_VARIANT"] == "cpu"
+        devices = service["deploy"]["resources"]["reservations"]["devices"]
+        assert any(d["driver"] == "nvidia" and "gpu" in d["capabilities"] for d in devices)
+        assert service["image"] != compose["services"][target]["image"]
 
 
 # ---- the Dockerfile -------------------------------------------------------------------------
@@ -588,6 +592,7 @@ def test_compose_refuses_to_build_cpu_images_without_a_torch_index() -> None:
     compose = load_compose(COMPOSE, shell_env={"TORCH_INDEX_URL": index}, required_env={})
     cpu = client_services(compose)
     gpu = cpu.pop("perception-gpu")["build"]["args"]
+    assert cpu.pop("planner-gpu")["build"]["args"] == gpu
     assert set(cpu) == set(SERVICES)
     for name, service in cpu.items():
         assert service["build"]["args"] == {"TORCH_VARIANT": "cpu", "TORCH_INDEX_URL": index}, name
@@ -673,7 +678,7 @@ def test_the_tls_override_gives_every_service_its_own_identity(
     listen = json.loads(config.get_json("listen/endpoints"))
     assert listen and all(endpoint.startswith("tls/") for endpoint in listen)
     for name, service in client_services(compose_tls).items():
-        identity = service["build"]["target"]  # perception-gpu is perception
+        identity = service["build"]["target"]  # perception-gpu is perception, ...
         env = service["environment"]
         assert env["LENSDFF_ZENOH_CONNECT"] == TLS_ROUTER_ENDPOINT, name
         assert env["LENSDFF_ZENOH_CONFIG"] == f"/certs/{identity}/client.json5", name
