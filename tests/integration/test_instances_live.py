@@ -13,6 +13,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 from conftest import make_stack
@@ -166,3 +167,18 @@ def test_killing_one_instance_mid_burst_loses_no_request(
     assert len(moved) == 2, [t.attempts for t in traces]
     assert all(t.attempts[1] == (ids["evaluator"], "ok") for t in moved)
     assert [s.instance_id for s in client.instances("evaluator")] == [ids["evaluator"]]
+
+
+def test_a_restarted_instance_serves_again_and_down_stops_every_instance(
+    two_evaluators: LocalStack, client: Client
+) -> None:
+    two_evaluators.start("evaluator-2")  # after the kill above: its own log, a new record
+    healthy = two_evaluators.wait_healthy(60, services=["evaluator-2"])
+    assert healthy["evaluator-2"].pid == two_evaluators.processes["evaluator-2"].pid
+    wait_for(lambda: len(client.instances("evaluator")) == 2)
+    processes = list(two_evaluators.processes.values())
+    assert {p.name for p in processes} == {"router", "evaluator", "evaluator-2"}
+    assert all(Path(p.log_path).name == f"{p.name}.log" for p in processes)
+    stopped = two_evaluators.down()
+    assert set(stopped) == {"router", "evaluator", "evaluator-2"}
+    assert not any(p.alive() for p in processes)
