@@ -3,8 +3,10 @@ tiny size on a machine where no stack of theirs is up."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
+import uuid
 from pathlib import Path
 
 import psutil
@@ -15,30 +17,31 @@ pytestmark = pytest.mark.slow
 BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
 
 
+# Every process the benchmark starts inherits this variable: what is left with it is its.
+MARK = "BENCHMARK_STACK_TEST_MARK"
+
+
 def _run(script: str, *args: str, timeout_s: float = 600.0) -> str:
-    before = {p.pid for p in psutil.process_iter()}
+    mark = uuid.uuid4().hex
     done = subprocess.run(
         [sys.executable, str(BENCHMARKS / script), *args],
         capture_output=True,
         text=True,
         timeout=timeout_s,
+        env={**os.environ, MARK: mark},
     )
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    # What it started, it stopped: no service or router process of its own is left.
-    left = [
-        p.cmdline()
-        for p in psutil.process_iter()
-        if p.pid not in before and "lensdff." in " ".join(_cmdline(p))
-    ]
+    # What it started, it stopped: no router or service process of its run is left.
+    left = [p.info["cmdline"] for p in psutil.process_iter(["cmdline"]) if _marked(p, mark)]
     assert not left, left
     return done.stdout.strip().splitlines()[-1]
 
 
-def _cmdline(process: psutil.Process) -> list[str]:
+def _marked(process: psutil.Process, mark: str) -> bool:
     try:
-        return process.cmdline()
+        return process.environ().get(MARK) == mark
     except psutil.Error:
-        return []
+        return False
 
 
 def _figures(line: str) -> dict[str, str]:
