@@ -106,7 +106,6 @@ class HandPoints:
             primitive_mapping(primitive).open_joints, dtype=torch.float32
         )
         self.T_palm_base = self.model.T_palm_base
-        self.device = torch.device("cpu")
         if self.steps is not None:
             self._build_table(self.steps)
 
@@ -129,7 +128,6 @@ class HandPoints:
             value = getattr(self, name, None)
             if value is not None:
                 setattr(self, name, value.to(device))
-        self.device = device
         return self
 
     def _build_table(self, steps: int) -> None:
@@ -244,5 +242,5 @@ class HandPoints:
         self, planes_base: torch.Tensor, T_world_palm: torch.Tensor
     ) -> torch.Tensor:
         """Points (B, 3, M) in the hand base frame -> (B, 3, M) world."""
-        T_world_base = T_world_palm @ self.T_palm_base.to(T_world_palm.device)
+        T_world_base = T_world_palm @ self.T_palm_base
         return T_world_base[:, :3, :3] @ planes_base + T_world_base[:, :3, 3:]
